@@ -1,0 +1,32 @@
+"""TensorDict keys written and read by the NSactor agent (actor, loss, dataset labels).
+
+Environment/observation keys live in :mod:`nsactor.envs.keys`; this file adds the model-side ones.
+Shapes omit the batch dim ``B``; ``D`` is the voxel grid size of the preset.
+"""
+
+# --- model inputs prepared from observations ----------------------------------------------
+VOXELS = "voxels"                  # float32 [10, D, D, D], PerAct voxel features (mean xyz, rgb, occupancy, index)
+LANG_EMBEDDING = "lang_embedding"  # float32 [L], sentence embedding of the instruction (teacher-dependent L)
+
+# --- model outputs -----------------------------------------------------------------------
+Q_TRANS = "q_trans"                # float32 [D, D, D], translation Q over the voxel grid
+Q_ROT = "q_rot"                    # float32 [3, 72], per-Euler-axis rotation Q
+Q_OPEN = "q_open"                  # float32 [2], gripper open Q
+Q_COLLIDE = "q_collide"            # float32 [2], ignore-collisions Q
+TOKEN_LOGITS = "token_logits"      # float32 [L_tokens, V], next-scale transformer logits (auxiliary VAR loss)
+TOKEN_TARGETS = "token_targets"    # int64 [L_tokens], observation token indices the transformer is trained on
+
+# Discrete labels (computed from the continuous expert action at sample time, after augmentation).
+LABEL = "label"                    # nested composite
+TRANS_INDEX = "trans_index"        # int64 [3], voxel index of the goal position
+ROT_BINS = "rot_bins"              # int64 [3], PerAct Euler bins
+OPEN_LABEL = "gripper_open"        # int64 [1]
+COLLIDE_LABEL = "ignore_collisions"  # int64 [1]
+
+# --- loss outputs (named losses, TorchRL LossModule convention) --------------------------
+LOSS_TRANS = "loss_trans"
+LOSS_ROT = "loss_rot"
+LOSS_OPEN = "loss_open"
+LOSS_COLLIDE = "loss_collide"
+LOSS_RECON = "loss_recon"
+LOSS_TOKEN = "loss_token"

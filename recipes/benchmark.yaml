@@ -1,0 +1,22 @@
+# python recipes/benchmark.py suite=sim out=bench_sim.json
+suite: sim            # sim | model | all
+out: null
+seed: 0
+sim:
+  tasks: all          # per-task render / execution timings (the worst task is reported too)
+  episodes_per_task: 3
+  render_repeats: 30
+  accuracy_goals: 200
+  image_size: 128
+  nerf_views: 19
+
+hydra:
+  run:
+    dir: .
+  output_subdir: null
+  job:
+    chdir: false
+defaults:
+  - _self_
+  - override hydra/job_logging: none
+  - override hydra/hydra_logging: none
