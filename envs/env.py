@@ -57,8 +57,10 @@ class PandaKeyframeEnv(EnvBase):
         variation: force a variation index (default: sampled uniformly per episode).
         instruction_index: which RLBench template to use (0 = the first, as PerAct/GNFactor do).
         seed: seed of the env's generator (episode seeds are drawn from it unless a reset passes one).
-        record_every: if > 0, also render the policy cameras every ``record_every`` dense frames during execution
-            (for PerAct's demo augmentation); stored in ``env.intermediate_observations``.
+        augment_every: if > 0, PerAct's demo augmentation: every ``augment_every``-th dense frame recorded while a
+            keyframe executes is also observed (policy cameras, proprio, TCP pose) and returned in the step output
+            under ``("augment", ...)`` with ``augment_slots`` fixed slots and a ``valid`` mask (PerAct: every 10th).
+        augment_slots: slots per step for those frames (extra frames are subsampled evenly).
     """
 
     def __init__(
@@ -75,7 +77,8 @@ class PandaKeyframeEnv(EnvBase):
         variation: int | None = None,
         instruction_index: int = 0,
         seed: int | None = None,
-        record_every: int = 0,
+        augment_every: int = 0,
+        augment_slots: int = 4,
         task_id: int = 0,
         device: str | torch.device = "cpu",
     ):
@@ -100,7 +103,8 @@ class PandaKeyframeEnv(EnvBase):
         self.max_keyframes = int(max_keyframes)
         self.fixed_variation = variation
         self.instruction_index = int(instruction_index)
-        self.record_every = int(record_every)
+        self.augment_every = int(augment_every)
+        self.augment_slots = int(augment_slots)
         self._rng = np.random.default_rng(seed)
 
         self._build_scene(execution or ExecutionConfig())
@@ -112,7 +116,7 @@ class PandaKeyframeEnv(EnvBase):
         self.keyframe_index = 0
         self.expert_plan: list[Keyframe] = []
         self.last_outcome = Outcome()
-        self.intermediate_observations: list[tuple[int, TensorDict]] = []
+        self._augment_frames: list[tuple[int, TensorDict]] = []
 
     # --- scene ------------------------------------------------------------------------------
     def _build_scene(self, execution: ExecutionConfig) -> None:
@@ -146,7 +150,7 @@ class PandaKeyframeEnv(EnvBase):
                 {f"{obj}/": mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, f"magic_{obj}")
                  for obj in self.task.graspables}
             )
-        if self.record_every > 0:
+        if self.augment_every > 0:
             self.executor.on_record = self._on_record
 
         self._renderer: MultiCameraRenderer | None = None
@@ -232,6 +236,11 @@ class PandaKeyframeEnv(EnvBase):
             if self.nerf_semantics:
                 nerf[K.SEMANTIC] = Unbounded(shape=(V, Hn, Hn), dtype=torch.int64)
             obs[K.NERF] = Composite(nerf)
+        if self.augment_every > 0:
+            frame = Composite({k: obs[k] for k in (K.CAMERAS, K.PROPRIO, K.EE_POSE, K.JOINT_POSITIONS)})
+            frame[K.AUGMENT_VALID] = Categorical(2, shape=(), dtype=torch.bool)
+            obs[K.AUGMENT] = frame.expand(self.augment_slots)
+            self._augment_template = frame.zero().exclude(K.AUGMENT_VALID)
         self.observation_spec = Composite(obs)
         self.action_spec = Composite({K.ACTION: Composite(self._action_leaf_specs())})
         self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32)
@@ -303,7 +312,7 @@ class PandaKeyframeEnv(EnvBase):
         self.last_outcome = Outcome()
         self.executor._blowup_warnings = self.executor._instability_warnings()
         self.executor.recording = type(self.executor.recording)()
-        self.intermediate_observations = []
+        self._augment_frames = []
         self.executor.recording.append(sim)
 
     def _reset_robot(self) -> None:
@@ -320,16 +329,28 @@ class PandaKeyframeEnv(EnvBase):
         mujoco.mj_forward(m, d)
 
     def _feasible(self, plan: list[Keyframe]) -> bool:
-        """RLBench rejects placements whose waypoints fail IK (collisions ignored)."""
+        """RLBench rejects placements whose waypoints fail IK or path planning with collisions ignored.
+
+        Every goal must have an IK solution; straight (``ignore_collisions``) moves, the contact moves, must be
+        trackable along the line (within 1 cm) from the previous goal's configuration.
+        """
         q = self.sim.data.qpos.copy()
+        start = self.sim.tcp_pose()
         for kf in plan:
             if not np.all(np.isfinite(kf.position)):
                 return False
-            res = self.ik.solve(q, kf.position, kf.quaternion, max_iters=200)
-            if not res.converged:
+            if kf.ignore_collisions:
+                poses = self.executor.plan_cartesian(kf, False, start=start)
+                _, res = self.ik.track(q, poses, avoid_collisions=False)
+                ok = res.converged and res.path_error < 0.01
+            else:
+                res = self.ik.solve(q, kf.position, kf.quaternion, max_iters=200)
+                ok = res.converged
+            if not ok:
                 return False
             q = q.copy()
             q[self.sim.arm_qpos_adr] = res.q
+            start = (kf.position, kf.quaternion)
         return True
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -374,8 +395,34 @@ class PandaKeyframeEnv(EnvBase):
 
     # --- observation -------------------------------------------------------------------------
     def _on_record(self, frame_index: int) -> None:
-        if frame_index % self.record_every == 0:
-            self.intermediate_observations.append((frame_index, self._camera_observation()))
+        if frame_index % self.augment_every == 0:
+            self._augment_frames.append((frame_index, self._frame_observation()))
+
+    def _frame_observation(self) -> TensorDict:
+        pos, quat = self.sim.tcp_pose()
+        return TensorDict(
+            {
+                K.CAMERAS: self._camera_observation(),
+                K.PROPRIO: torch.from_numpy(self.proprio()),
+                K.EE_POSE: _float(np.concatenate([pos, quat])),
+                K.JOINT_POSITIONS: _float(self.sim.arm_qpos()),
+            },
+            batch_size=[],
+        )
+
+    def _augment_observation(self) -> TensorDict:
+        """The frames captured during the last keyframe (not its final frame), in ``augment_slots`` slots."""
+        last = len(self.executor.recording) - 1
+        frames = [td for i, td in self._augment_frames if i != last]
+        self._augment_frames = []
+        if len(frames) > self.augment_slots:
+            keep = np.linspace(0, len(frames) - 1, self.augment_slots).round().astype(int)
+            frames = [frames[i] for i in keep]
+        template = self._augment_template
+        slots = [frames[i] if i < len(frames) else template for i in range(self.augment_slots)]
+        out = torch.stack(slots)
+        out[K.AUGMENT_VALID] = torch.arange(self.augment_slots) < len(frames)
+        return out
 
     def _camera_observation(self) -> TensorDict:
         if not self.cameras:  # e.g. expert checks: no rendering at all
@@ -462,6 +509,8 @@ class PandaKeyframeEnv(EnvBase):
         td[K.TASK] = NonTensorData(self.task.name)
         if self.nerf_views:
             td[K.NERF] = self._nerf_observation()
+        if self.augment_every > 0:
+            td[K.AUGMENT] = self._augment_observation()
         if reward is not None:  # only steps carry a reward (TorchRL forbids it at reset)
             td[K.REWARD] = torch.tensor([reward], dtype=torch.float32)
         return td

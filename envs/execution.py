@@ -243,9 +243,10 @@ class KeyframeExecutor:
                 top = max(top, center[2] + half[2])
         return top
 
-    def plan_cartesian(self, kf: Keyframe, avoid_collisions: bool) -> list[tuple[np.ndarray, np.ndarray]]:
+    def plan_cartesian(self, kf: Keyframe, avoid_collisions: bool, start=None) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Cartesian poses from ``start`` (default: the current TCP pose) to the keyframe goal."""
         c = self.config
-        p0, q0 = self.sim.tcp_pose()
+        p0, q0 = start if start is not None else self.sim.tcp_pose()
         p1, q1 = kf.position, kf.quaternion
         if not avoid_collisions:
             return sample_segment(p0, q0, p1, q1, c.path_step_m, c.path_step_deg)

@@ -35,6 +35,7 @@ class IKResult:
     pos_error: float  # metres
     rot_error: float  # degrees
     iterations: int
+    path_error: float = 0.0  # metres, largest TCP deviation from the intermediate poses of a tracked path
 
 
 class PandaIK:
@@ -148,14 +149,16 @@ class PandaIK:
             limits.append(self.collision_limit)
         path = []
         total = 0
+        worst = 0.0
         for pos, quat in poses[:-1]:
             # Loose tolerance along the way: the path only needs to stay close to the line.
             _, it = self._iterate(pos, quat, iters_per_pose, 0.1, limits, 2e-3, 1.5)
             total += it
+            worst = max(worst, self._errors(pos, quat)[0])
             path.append(self.configuration.q[self.arm_qpos].copy())
         pos, quat = poses[-1]
         ok, it = self._iterate(pos, quat, final_iters, 0.1, limits, self.pos_tolerance, self.rot_tolerance)
         total += it
         path.append(self.configuration.q[self.arm_qpos].copy())
         p_err, r_err = self._errors(pos, quat)
-        return np.asarray(path), IKResult(path[-1], ok, p_err, r_err, total)
+        return np.asarray(path), IKResult(path[-1], ok, p_err, r_err, total, max(worst, p_err))

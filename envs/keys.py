@@ -64,5 +64,10 @@ EXEC_TIMEOUT = "exec_timeout"        # the arm did not settle at the goal within
 GOAL_POS_ERROR = "goal_pos_error"    # float32 [1], metres between reached TCP and the goal
 GOAL_ROT_ERROR = "goal_rot_error"    # float32 [1], degrees between reached TCP and the goal
 
+# PerAct demo augmentation (env option ``augment_every``): intermediate frames of the last keyframe's execution,
+# each paired (by the dataset writer) with the keyframe that was executing.
+AUGMENT = "augment"          # composite [S slots]: (AUGMENT, CAMERAS, ...), PROPRIO, EE_POSE, JOINT_POSITIONS
+AUGMENT_VALID = "valid"      # bool [S]
+
 FAILURE_FLAGS = (IK_FAILED, OUT_OF_WORKSPACE, UNSTABLE, EXEC_TIMEOUT)
 ACTION_FIELDS = (POSITION, QUATERNION, GRIPPER_OPEN, IGNORE_COLLISIONS)

@@ -23,9 +23,9 @@ def register_task(cls: type[Task]) -> type[Task]:
 def _load() -> None:
     if _REGISTRY:
         return
-    from .tasks import TASK_CLASSES
+    from .tasks import load_task_classes
 
-    for cls in TASK_CLASSES:
+    for cls in load_task_classes():
         register_task(cls)
 
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..props import add_sensor, attach_free, attach_static, compound
+from ..skills import grasp_sequence, place_sequence
 from ..task import Keyframe, Task
 
 HANDSET_REL = (0.002, 0.237)
@@ -69,10 +70,11 @@ class PhoneOnBase(Task):
         return sim.overlaps("phone/", "success") and sim.nothing_grasped("phone/")
 
     def expert_keyframes(self, sim) -> list[Keyframe]:
-        rpy = (180.0, -3.0, 180.0)  # RLBench wp0-wp4 orientation: pointing down, fingers across the handset
-        above = self.keyframe(sim, (0.029, 0.240, 0.125), rpy)
-        grasp = self.keyframe(sim, (0.029, 0.240, 0.050), rpy, gripper_open=0)
-        lift = self.keyframe(sim, (0.029, 0.240, 0.125), rpy, gripper_open=0, ignore_collisions=1)
-        over_base = self.keyframe(sim, (0.028, SLOT_Y, 0.158), rpy, gripper_open=0)
-        release = self.keyframe(sim, (0.028, SLOT_Y, 0.111), rpy, gripper_open=1, ignore_collisions=1)
-        return [above, grasp, lift, over_base, release]
+        # RLBench wp0-wp4: above the handset, grasp (close), lift (ignore_collisions), above the slot, lower and
+        # release (ignore_collisions); pointing down with the fingers across the handset.
+        rpy = (180.0, -3.0, 180.0)
+        return (grasp_sequence(self, sim, (0.029, 0.240, 0.050), rpy, approach=0.075, lift=0.075)
+                + place_sequence(self, sim, (0.028, SLOT_Y, 0.111), rpy, approach=0.047))
+
+
+TASKS = (PhoneOnBase,)

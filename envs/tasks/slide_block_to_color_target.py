@@ -31,8 +31,10 @@ PATHS = (
     ((0.022, 0.052, 1), (0.022, -0.295, 1)),
     ((0.078, -0.027, 0), (-0.172, -0.027, 0), (-0.072, -0.027, 0), (-0.215, 0.100, 1), (-0.219, -0.124, 1)),
 )
-# TCP height while pushing (RLBench 0.027); lower, the hand's underside (3.7 cm above the TCP) hit the block's top.
+# TCP height while pushing (RLBench 0.027); the hand's underside is 3.7 cm above the TCP and must clear the block's
+# top by a few mm (pushing lower, the hand hit the block, measured), so taller blocks are pushed higher.
 PUSH_Z = 0.027
+HAND_ABOVE_TCP = 0.037
 # Block-table friction 0.5 (MuJoCo takes the larger of the two geoms'): a cube pushed at height h tips over when
 # mu * h > half its width, and the closed fingers touch it up to its top; with mu = 1 it tipped (measured).
 BLOCK_FRICTION = (0.4, 0.005, 0.0001)
@@ -76,7 +78,29 @@ class SlideBlockToColorTarget(Task):
         for k, (x, y, axis) in enumerate(path):
             # tool x along the push axis, so the wide side of the closed fingers (tool y) faces the block
             yaw = base_yaw + (0.0 if axis == 0 else np.pi / 2)
-            pos, _ = self.to_world(sim, (x, y, PUSH_Z))
+            push_z = max(PUSH_Z, 2 * BLOCK_HALF * self.block_scale + 0.008 - HAND_ABOVE_TCP)
+            pos, _ = self.to_world(sim, (x, y, push_z))
             keyframes.append(Keyframe(pos, self.grasp_quat_topdown(yaw), gripper_open=0,
                                       ignore_collisions=int(k > 0)))
         return keyframes
+
+
+class SlideBlockLarge(SlideBlockToColorTarget):
+    """Generalization variant "slide (L)" (paper Table III, evaluation only): the block is 1.25x larger
+    (0.0703 m cube, same mass); layout, targets, instructions and expert paths are unchanged."""
+
+    name = "slide_block_large"
+    eval_only = True
+    block_scale = 1.25
+
+
+class SlideBlockSmall(SlideBlockToColorTarget):
+    """Generalization variant "slide (S)" (paper Table III, evaluation only): the block is 0.75x smaller
+    (0.0422 m cube, same mass); layout, targets, instructions and expert paths are unchanged."""
+
+    name = "slide_block_small"
+    eval_only = True
+    block_scale = 0.75
+
+
+TASKS = (SlideBlockToColorTarget, SlideBlockLarge, SlideBlockSmall)

@@ -1,0 +1,240 @@
+"""Parallel demo collection: the scripted expert runs as a TorchRL policy inside a ``ParallelEnv``.
+
+Each worker is a :class:`~nsactor.envs.multitask.MultiTaskEnv` (every task, built lazily), so workers are spawned
+once for the whole collection. Episode ``i`` of task ``t`` uses ``episode_seeds(seed, t, ...)[i]``; a run into an
+existing folder collects only the indices that are not committed yet. Demos that do not end in success are
+discarded, as RLBench does, and the next index is tried.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict
+from torchrl.envs import ParallelEnv, SerialEnv
+from torchrl.envs.utils import step_mdp
+from tqdm import tqdm
+
+from . import keys as K
+from .arena import STATIC_CAMERAS
+from .dataset import (
+    EPISODE_ID,
+    INSTRUCTION_ID,
+    IS_KEYFRAME,
+    NERF_VALID,
+    ROT_BINS,
+    DatasetSpec,
+    DemoWriter,
+)
+from .experts import ExpertPolicy
+from .geometry import quat_to_discrete_euler
+from .multitask import MultiTaskEnv
+from .registry import task_id
+from .seeding import episode_seeds
+from .utils import atomic_write_json
+
+
+@dataclass
+class CollectionConfig:
+    tasks: list[str]
+    demos_per_task: int
+    out: str
+    workers: int = 2
+    seed: int = 0
+    cameras: tuple[str, ...] = ("front",)
+    image_size: int = 128
+    nerf_views: int = 19
+    nerf_image_size: int = 128
+    augment_every: int = 0  # PerAct demo augmentation: every n-th dense frame (PerAct: 10); 0 = off
+    max_keyframes: int = 25
+    max_attempts_per_demo: int = 3  # candidate seeds tried per requested demo before giving up on a task
+    progress: bool = True
+
+
+def _rows_for_step(obs: TensorDict, action: TensorDict, nxt: TensorDict, spec: DatasetSpec) -> list[TensorDict]:
+    """Dataset rows produced by one env step: the keyframe row, plus demo-augmentation rows."""
+    q = action[K.QUATERNION].double().numpy()
+    act = {
+        K.POSITION: action[K.POSITION].float(),
+        K.QUATERNION: action[K.QUATERNION].float(),
+        ROT_BINS: torch.from_numpy(quat_to_discrete_euler(q)),
+        K.GRIPPER_OPEN: action[K.GRIPPER_OPEN].long(),
+        K.IGNORE_COLLISIONS: action[K.IGNORE_COLLISIONS].long(),
+    }
+    base = {
+        K.TASK_ID: obs[K.TASK_ID], K.VARIATION: obs[K.VARIATION], K.KEYFRAME_INDEX: obs[K.KEYFRAME_INDEX],
+        K.EPISODE_SEED: obs[K.EPISODE_SEED], K.ACTION: act,
+        INSTRUCTION_ID: torch.zeros(1, dtype=torch.int64), EPISODE_ID: torch.zeros(1, dtype=torch.int64),
+    }
+
+    def cams(src):
+        return {c: {f: src[K.CAMERAS, c, f] for f in (K.RGB, K.DEPTH, K.INTRINSICS, K.EXTRINSICS)}
+                for c in spec.cameras}
+
+    row = TensorDict({**base, K.CAMERAS: cams(obs), K.PROPRIO: obs[K.PROPRIO], K.EE_POSE: obs[K.EE_POSE],
+                      K.JOINT_POSITIONS: obs[K.JOINT_POSITIONS], IS_KEYFRAME: torch.ones(1, dtype=torch.bool),
+                      NERF_VALID: torch.tensor([spec.nerf_views > 0])}, batch_size=[])
+    if spec.nerf_views:
+        row[K.NERF] = obs[K.NERF].clone()
+    rows = [row]
+    if K.AUGMENT in nxt.keys():
+        aug = nxt[K.AUGMENT]
+        valid = aug.get(K.AUGMENT_VALID)
+        for s in range(aug.batch_size[0]):
+            if not bool(valid[s]):
+                continue
+            frame = aug[s]
+            r = TensorDict({**base, K.CAMERAS: cams(frame), K.PROPRIO: frame[K.PROPRIO], K.EE_POSE: frame[K.EE_POSE],
+                            K.JOINT_POSITIONS: frame[K.JOINT_POSITIONS], IS_KEYFRAME: torch.zeros(1, dtype=torch.bool),
+                            NERF_VALID: torch.zeros(1, dtype=torch.bool)}, batch_size=[])
+            if spec.nerf_views:
+                r[K.NERF] = torch.zeros_like(row[K.NERF])
+            rows.append(r)
+    return rows
+
+
+def collect_demos(cfg: CollectionConfig) -> dict:
+    """Collect (or complete) ``demos_per_task`` expert demos per task into ``cfg.out``; returns the run stats."""
+    if cfg.demos_per_task < 0 or cfg.workers < 1:
+        raise ValueError(f"demos_per_task must be >= 0 and workers >= 1, got {cfg.demos_per_task}, {cfg.workers}")
+    spec = DatasetSpec(tuple(cfg.cameras), cfg.image_size, cfg.nerf_views, cfg.nerf_image_size, True)
+    env_kwargs = dict(cameras=tuple(cfg.cameras), image_size=cfg.image_size, nerf_views=cfg.nerf_views,
+                      nerf_image_size=cfg.nerf_image_size, max_keyframes=cfg.max_keyframes,
+                      augment_every=cfg.augment_every)
+    # capacity estimate: keyframes (<= 12 per demo on our tasks) plus augmentation rows; grows if exceeded
+    per_demo = 12 * (1 + (3 if cfg.augment_every else 0))
+    collection = {
+        "seed": cfg.seed, "augment_every": cfg.augment_every, "max_keyframes": cfg.max_keyframes,
+        "cameras": {c.name: {"eye": c.eye, "target": c.target, "fovy": c.fovy} for c in STATIC_CAMERAS},
+    }
+    writer = DemoWriter(cfg.out, spec, capacity=max(1, per_demo * cfg.demos_per_task * len(cfg.tasks)),
+                        collection=collection)
+    done = writer.committed()
+    failed = {t: set(v) for t, v in writer.meta.collection.get("failed", {}).items()}
+
+    jobs: deque = deque()
+    missing_per_task = {}
+    for t in cfg.tasks:
+        have = done.get(t, set())
+        need = cfg.demos_per_task - len(have)
+        missing_per_task[t] = max(need, 0)
+        if need <= 0:
+            continue
+        limit = cfg.demos_per_task * cfg.max_attempts_per_demo
+        candidates = [i for i in range(limit) if i not in have and i not in failed.get(t, set())]
+        seeds = episode_seeds(cfg.seed, t, limit)
+        jobs.extend((t, i, seeds[i]) for i in candidates)
+    total = sum(missing_per_task.values())
+    stats = {"demos": 0, "workers": cfg.workers, "demos_per_minute": 0.0,
+             "bytes_per_transition": spec.bytes_per_row(), "failed_demos": 0, "rows": 0}
+    t0 = time.perf_counter()
+    if total == 0:
+        atomic_write_json(writer.root / "collect_stats.json", stats)
+        return stats
+
+    remaining = dict(missing_per_task)
+    bars = {t: tqdm(total=n, desc=t, disable=not cfg.progress, leave=False, position=i + 1)
+            for i, (t, n) in enumerate(missing_per_task.items()) if n > 0}
+    overall = tqdm(total=total, desc="demos", disable=not cfg.progress, position=0)
+
+    t_ready = t0
+    make = functools.partial(MultiTaskEnv, list(cfg.tasks), **env_kwargs)
+    env = SerialEnv(1, make) if cfg.workers == 1 else ParallelEnv(cfg.workers, make)
+    policy = ExpertPolicy()
+    W = cfg.workers
+    try:
+        def next_job():
+            while jobs:
+                t, i, s = jobs.popleft()
+                if remaining[t] > 0:
+                    return t, i, s
+            return None
+
+        assigned = [next_job() for _ in range(W)]
+        reset = TensorDict({K.TASK_ID: torch.tensor([[task_id(a[0]) if a else task_id(cfg.tasks[0])] for a in assigned]),
+                            K.EPISODE_SEED: torch.tensor([[a[2] if a else 0] for a in assigned])}, batch_size=[W])
+        td = env.reset(reset)
+        t_ready = time.perf_counter()  # throughput is measured once the workers are up
+        # Strings stay out of the loop's tensordicts (restacking NonTensorStacks breaks indexing); keep them aside.
+        instructions = list(td.get(K.INSTRUCTION).tolist())
+        td = td.exclude(K.INSTRUCTION, K.TASK)
+        rows: list[list[TensorDict]] = [[] for _ in range(W)]
+        while any(a is not None for a in assigned):
+            td = policy(td)
+            out = env.step(td)
+            out = out.exclude(K.INSTRUCTION, K.TASK, ("next", K.INSTRUCTION), ("next", K.TASK))
+            nxt = out["next"]
+            to_reset = torch.zeros(W, dtype=torch.bool)
+            new_task = torch.zeros(W, dtype=torch.int64)
+            new_seed = torch.zeros(W, dtype=torch.int64)
+            for w in range(W):
+                if assigned[w] is None:
+                    continue
+                out_w = out[w]
+                rows[w] += _rows_for_step(out_w, out_w[K.ACTION], nxt[w], spec)
+                finished = bool(nxt[w][K.DONE]) or not bool(nxt[w][K.EXPERT, K.EXPERT_VALID])
+                if not finished:
+                    continue
+                t, i, s = assigned[w]
+                if bool(nxt[w][K.SUCCESS]) and remaining[t] > 0:
+                    writer.add_demo(torch.stack(rows[w]), t, i, s, int(out_w[K.VARIATION]), instructions[w],
+                                    semantic_labels(t))
+                    remaining[t] -= 1
+                    stats["demos"] += 1
+                    stats["rows"] += len(rows[w])
+                    bars[t].update(1)
+                    overall.update(1)
+                elif not bool(nxt[w][K.SUCCESS]):
+                    failed.setdefault(t, set()).add(i)
+                    writer.meta.collection["failed"] = {k: sorted(v) for k, v in failed.items()}
+                    stats["failed_demos"] += 1
+                rows[w] = []
+                assigned[w] = next_job()
+                if assigned[w] is not None:
+                    to_reset[w] = True
+                    new_task[w] = task_id(assigned[w][0])
+                    new_seed[w] = assigned[w][2]
+            td = step_mdp(out).exclude(K.INSTRUCTION, K.TASK)
+            if bool(to_reset.any()):
+                r = TensorDict({"_reset": to_reset.unsqueeze(-1), K.TASK_ID: new_task.unsqueeze(-1),
+                                K.EPISODE_SEED: new_seed.unsqueeze(-1)}, batch_size=[W])
+                fresh = env.reset(r)
+                fresh_instr = fresh.get(K.INSTRUCTION).tolist()
+                fresh = fresh.exclude(K.INSTRUCTION, K.TASK)
+                td = torch.stack([fresh[w] if to_reset[w] else td[w] for w in range(W)])
+                for w in range(W):
+                    if to_reset[w]:
+                        instructions[w] = fresh_instr[w]
+        if any(n > 0 for n in remaining.values()):
+            raise RuntimeError(f"could not collect every demo; still missing {remaining} (the expert failed on "
+                               f"more than {cfg.max_attempts_per_demo}x the requested seeds)")
+    finally:
+        env.close()
+        for b in bars.values():
+            b.close()
+        overall.close()
+    end = time.perf_counter()
+    stats["seconds"] = end - t0
+    stats["startup_seconds"] = t_ready - t0
+    stats["demos_per_minute"] = 60.0 * stats["demos"] / max(end - t_ready, 1e-9)
+    atomic_write_json(writer.root / "collect_stats.json", stats)
+    return stats
+
+
+@functools.cache
+def _labels_of(task: str) -> tuple[str, ...]:
+    from .registry import make_env
+
+    env = make_env(task, cameras=(), nerf_views=0)
+    labels = tuple(env.semantic_labels)
+    env.close()
+    return labels
+
+
+def semantic_labels(task: str) -> list[str]:
+    """The env's semantic label list of a task (it depends only on the scene; built once per process)."""
+    return list(_labels_of(task))

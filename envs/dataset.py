@@ -1,0 +1,562 @@
+"""Demonstration datasets: one entry per keyframe transition in a TorchRL replay buffer on disk.
+
+Layout of a dataset folder ``DIR``::
+
+    DIR/metadata.json       schema version, tasks, episode table (seeds, variations, rows), counts, camera setup,
+                            package version, per-field checksums of the committed rows
+    DIR/instructions.json   instruction vocabulary (the stored ``instruction_id`` indexes it)
+    DIR/semantics.json      semantic label vocabulary of the neural-field views
+    DIR/storage/            the ``LazyMemmapStorage`` memmap files (TensorDict layout, one row per transition)
+    DIR/collect_stats.json  written by each collection run
+
+Commit protocol: a demo's rows are written after the committed rows, then ``metadata.json`` (the only place the
+number of committed rows is read from) is replaced atomically. A process killed at any point leaves a valid
+dataset: rows past the committed count are ignored and overwritten by the next run.
+
+Strings never go into the storage (``LazyMemmapStorage`` keeps only the first string of a non-tensor field):
+instructions are stored as ids into ``instructions.json``; tasks as their registry ``task_id`` (names in the
+metadata). Images are compact: RGB uint8, depth float16 (1 mm resolution at 1-2 m), semantics int16.
+
+Each row holds (shapes per row; ``C`` cameras, ``V`` views):
+
+- observation at the keyframe: ``(cameras, cam, rgb|depth|intrinsics|extrinsics)``, ``proprio``, ``ee_pose``,
+  ``joint_positions``, ``instruction_id``, ``task_id``, ``variation``, ``episode_id``, ``keyframe_index``,
+  ``episode_seed``, ``is_keyframe`` (False for PerAct demo-augmentation frames);
+- the action label of the next keyframe: ``(action, position|quaternion|rot_bins|gripper_open|ignore_collisions)``;
+- the neural-field views of that observation: ``(nerf, rgb|depth|intrinsics|extrinsics|semantic)`` and
+  ``nerf_valid`` (False on augmentation frames, which have no extra views).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+import zlib
+from dataclasses import asdict, dataclass, field
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer, TensorStorage
+from torchrl.data.replay_buffers.samplers import RandomSampler, Sampler
+
+from . import keys as K
+from .geometry import (
+    NUM_ROTATION_BINS,
+    SCENE_BOUNDS,
+    discrete_euler_to_quat,
+    in_bounds,
+    quat_multiply,
+    quat_to_discrete_euler,
+)
+from .utils import atomic_write_json
+
+SCHEMA_VERSION = 1
+METADATA = "metadata.json"
+INSTRUCTIONS = "instructions.json"
+SEMANTICS = "semantics.json"
+STORAGE = "storage"
+
+# Extra row keys of the dataset (beyond nsactor.envs.keys).
+INSTRUCTION_ID = "instruction_id"
+EPISODE_ID = "episode_id"
+IS_KEYFRAME = "is_keyframe"
+NERF_VALID = "nerf_valid"
+ROT_BINS = "rot_bins"
+
+
+class DatasetError(RuntimeError):
+    """A dataset folder is missing, incomplete, corrupted or of another schema (the message names the file)."""
+
+
+def package_version() -> str:
+    try:
+        return version("nsactor")
+    except PackageNotFoundError:  # pragma: no cover - running from a source tree without install
+        return "unknown"
+
+
+@dataclass
+class DatasetSpec:
+    """What a row holds. Shapes come from the env that produced the data."""
+
+    cameras: tuple[str, ...] = ("front",)
+    image_size: int = 128
+    nerf_views: int = 19
+    nerf_image_size: int = 128
+    nerf_semantics: bool = True
+
+    def row_template(self) -> TensorDict:
+        """A zero row with every field at its stored dtype and shape."""
+        H, V, Hn = self.image_size, self.nerf_views, self.nerf_image_size
+        cams = {
+            c: {
+                K.RGB: torch.zeros(H, H, 3, dtype=torch.uint8),
+                K.DEPTH: torch.zeros(H, H, dtype=torch.float16),
+                K.INTRINSICS: torch.zeros(3, 3),
+                K.EXTRINSICS: torch.zeros(4, 4),
+            }
+            for c in self.cameras
+        }
+        row = {
+            K.CAMERAS: cams,
+            K.PROPRIO: torch.zeros(4),
+            K.EE_POSE: torch.zeros(7),
+            K.JOINT_POSITIONS: torch.zeros(7),
+            INSTRUCTION_ID: torch.zeros(1, dtype=torch.int64),
+            K.TASK_ID: torch.zeros(1, dtype=torch.int64),
+            K.VARIATION: torch.zeros(1, dtype=torch.int64),
+            EPISODE_ID: torch.zeros(1, dtype=torch.int64),
+            K.KEYFRAME_INDEX: torch.zeros(1, dtype=torch.int64),
+            K.EPISODE_SEED: torch.zeros(1, dtype=torch.int64),
+            IS_KEYFRAME: torch.zeros(1, dtype=torch.bool),
+            K.ACTION: {
+                K.POSITION: torch.zeros(3),
+                K.QUATERNION: torch.zeros(4),
+                ROT_BINS: torch.zeros(3, dtype=torch.int64),
+                K.GRIPPER_OPEN: torch.zeros(1, dtype=torch.int64),
+                K.IGNORE_COLLISIONS: torch.zeros(1, dtype=torch.int64),
+            },
+            NERF_VALID: torch.zeros(1, dtype=torch.bool),
+        }
+        if V:
+            row[K.NERF] = {
+                K.RGB: torch.zeros(V, Hn, Hn, 3, dtype=torch.uint8),
+                K.DEPTH: torch.zeros(V, Hn, Hn, dtype=torch.float16),
+                K.INTRINSICS: torch.zeros(V, 3, 3),
+                K.EXTRINSICS: torch.zeros(V, 4, 4),
+            }
+            if self.nerf_semantics:
+                row[K.NERF][K.SEMANTIC] = torch.zeros(V, Hn, Hn, dtype=torch.int16)
+        return TensorDict(row, batch_size=[])
+
+    def bytes_per_row(self) -> int:
+        t = self.row_template()
+        return int(sum(v.numel() * v.element_size() for v in t.values(True, True)))
+
+
+@dataclass
+class Episode:
+    episode_id: int
+    task: str
+    index: int  # episode index within its task (seed = episode_seeds(seed, task, ...)[index])
+    seed: int
+    variation: int
+    instruction: str
+    start: int  # first row
+    rows: int
+    keyframes: int
+
+
+@dataclass
+class Metadata:
+    schema_version: int
+    package_version: str
+    spec: DatasetSpec
+    capacity: int
+    committed_rows: int = 0
+    episodes: list[Episode] = field(default_factory=list)
+    collection: dict = field(default_factory=dict)  # base seed, augmentation setting, camera poses
+    checksums: dict = field(default_factory=dict)  # field -> crc32 of the committed rows
+    created: str = field(default_factory=lambda: time.strftime("%Y-%m-%d %H:%M:%S"))
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        d["spec"]["cameras"] = list(self.spec.cameras)
+        d["tasks"] = sorted({e.task for e in self.episodes})
+        d["demos_per_task"] = {t: sum(e.task == t for e in self.episodes) for t in d["tasks"]}
+        return d
+
+    @classmethod
+    def from_json(cls, d: dict, path: Path) -> Metadata:
+        try:
+            spec = DatasetSpec(**{**d["spec"], "cameras": tuple(d["spec"]["cameras"])})
+            episodes = [Episode(**e) for e in d["episodes"]]
+            return cls(d["schema_version"], d["package_version"], spec, int(d["capacity"]), int(d["committed_rows"]),
+                       episodes, d.get("collection", {}), d.get("checksums", {}), d.get("created", ""))
+        except (KeyError, TypeError) as err:
+            raise DatasetError(f"{path}: malformed metadata ({err!r})") from err
+
+
+def _leaf_names(td: TensorDictBase) -> list[str]:
+    return sorted("/".join(k) if isinstance(k, tuple) else k for k in td.keys(True, True))
+
+
+def _crc(tensor: torch.Tensor, crc: int = 0) -> int:
+    return zlib.crc32(tensor.contiguous().view(torch.uint8).numpy().tobytes(), crc)
+
+
+def _key(name: str):
+    parts = tuple(name.split("/"))
+    return parts if len(parts) > 1 else parts[0]
+
+
+class Vocabulary:
+    """A growing string <-> id table persisted as a JSON list."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self.items: list[str] = json.loads(self.path.read_text()) if self.path.exists() else []
+        self._index = {s: i for i, s in enumerate(self.items)}
+
+    def id(self, s: str) -> int:
+        if s not in self._index:
+            self._index[s] = len(self.items)
+            self.items.append(s)
+        return self._index[s]
+
+    def save(self) -> None:
+        atomic_write_json(self.path, self.items)
+
+
+def read_metadata(root: str | os.PathLike) -> Metadata:
+    root = Path(root)
+    path = root / METADATA
+    if not path.exists():
+        raise DatasetError(f"{path}: missing dataset metadata (not a dataset folder, or never committed)")
+    try:
+        raw = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise DatasetError(f"{path}: unreadable JSON ({err})") from err
+    if raw.get("schema_version") != SCHEMA_VERSION:
+        raise DatasetError(f"{path}: schema version {raw.get('schema_version')!r} does not match this code's "
+                           f"{SCHEMA_VERSION}; re-collect the dataset or use a matching nsactor version")
+    return Metadata.from_json(raw, path)
+
+
+def _open_storage(root: Path, meta: Metadata, verify: bool) -> TensorDict:
+    """Memory-map the storage and check every file against the schema (size, dtype, shape) and checksums."""
+    folder = root / STORAGE
+    if not (folder / "meta.json").exists():
+        raise DatasetError(f"{folder / 'meta.json'}: missing storage metadata")
+    template = meta.spec.row_template()
+    for name in _leaf_names(template):
+        leaf = template.get(_key(name))
+        f = folder / f"{name}.memmap"
+        expected = meta.capacity * leaf.numel() * leaf.element_size()
+        if not f.exists():
+            raise DatasetError(f"{f}: missing storage file for field {name!r}")
+        size = f.stat().st_size
+        if size < expected:
+            raise DatasetError(f"{f}: truncated ({size} bytes, expected {expected} for {meta.capacity} rows of "
+                               f"{tuple(leaf.shape)} {leaf.dtype})")
+    try:
+        data = TensorDict.load_memmap(folder)
+    except Exception as err:  # noqa: BLE001 - any loader failure is a corrupted dataset for the user
+        raise DatasetError(f"{folder}: cannot memory-map the storage ({err!r})") from err
+    for name in _leaf_names(template):
+        leaf, stored = template.get(_key(name)), data.get(_key(name))
+        if stored.dtype != leaf.dtype or tuple(stored.shape[1:]) != tuple(leaf.shape):
+            raise DatasetError(f"{folder / (name + '.memmap')}: field {name!r} is {stored.dtype} "
+                               f"{tuple(stored.shape[1:])}, the schema says {leaf.dtype} {tuple(leaf.shape)}")
+    if verify and meta.committed_rows:
+        rows = data[: meta.committed_rows]
+        for name, crc in meta.checksums.items():
+            if _crc(rows.get(_key(name))) != crc:
+                raise DatasetError(f"{folder / (name + '.memmap')}: checksum mismatch in the committed rows "
+                                   f"(the file was modified or corrupted)")
+    return data
+
+
+class DemoWriter:
+    """Appends complete demos to a dataset folder with the commit protocol described in the module docstring."""
+
+    def __init__(self, root: str | os.PathLike, spec: DatasetSpec, capacity: int, collection: dict | None = None):
+        self.root = Path(root)
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.instructions = Vocabulary(self.root / INSTRUCTIONS)
+        self.semantics = Vocabulary(self.root / SEMANTICS)
+        if (self.root / METADATA).exists():
+            self.meta = read_metadata(self.root)
+            if asdict(self.meta.spec) != asdict(spec) | {"cameras": tuple(spec.cameras)}:
+                raise DatasetError(f"{self.root / METADATA}: existing dataset was collected with {self.meta.spec}, "
+                                   f"this run asks for {spec}; use another folder")
+            self.data = _open_storage(self.root, self.meta, verify=True)
+            self.storage = TensorStorage(self.data, max_size=self.meta.capacity)
+            if capacity > self.meta.capacity:
+                self._grow(capacity)
+        else:
+            if (self.root / STORAGE).exists():  # storage files from a run killed before its first commit
+                shutil.rmtree(self.root / STORAGE)
+            self.meta = Metadata(SCHEMA_VERSION, package_version(), spec, int(capacity), collection=collection or {})
+            self.storage = LazyMemmapStorage(int(capacity), scratch_dir=self.root / STORAGE, existsok=True,
+                                             auto_cleanup=False)
+            self.data = None
+        if collection:
+            self.meta.collection.update(collection)
+
+    # ---------------------------------------------------------------------------------------
+    def committed(self) -> dict[str, set[int]]:
+        out: dict[str, set[int]] = {}
+        for e in self.meta.episodes:
+            out.setdefault(e.task, set()).add(e.index)
+        return out
+
+    def _grow(self, capacity: int) -> None:
+        """Copy the committed rows into a larger storage and swap it in (atomic at the folder rename)."""
+        tmp = self.root / (STORAGE + ".grow")
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        new = self.meta.spec.row_template().expand(capacity).memmap_like(prefix=tmp)
+        n = self.meta.committed_rows
+        if n:
+            new[:n] = self.data[:n]
+        old = self.root / (STORAGE + ".old")
+        if old.exists():
+            shutil.rmtree(old)
+        os.replace(self.root / STORAGE, old)
+        os.replace(tmp, self.root / STORAGE)
+        shutil.rmtree(old)
+        self.meta.capacity = int(capacity)
+        self._commit_metadata()
+        self.data = TensorDict.load_memmap(self.root / STORAGE)
+        self.storage = TensorStorage(self.data, max_size=capacity)
+
+    def add_demo(self, rows: TensorDictBase, task: str, index: int, seed: int, variation: int,
+                 instruction: str, semantic_labels: list[str]) -> Episode:
+        """Write one complete demo (rows in order) and commit it."""
+        n = rows.batch_size[0]
+        start = self.meta.committed_rows
+        if start + n > self.meta.capacity:
+            self._grow(max(2 * self.meta.capacity, start + n))
+        rows = rows.clone()
+        iid = self.instructions.id(instruction)
+        rows[INSTRUCTION_ID] = torch.full((n, 1), iid, dtype=torch.int64)
+        episode_id = len(self.meta.episodes)
+        rows[EPISODE_ID] = torch.full((n, 1), episode_id, dtype=torch.int64)
+        if K.NERF in rows.keys() and K.SEMANTIC in rows[K.NERF].keys():
+            lut = torch.tensor([self.semantics.id(s) for s in semantic_labels] + [-1], dtype=torch.int16)
+            sem = rows[K.NERF, K.SEMANTIC].long()
+            rows[K.NERF, K.SEMANTIC] = lut[torch.where(sem < 0, len(semantic_labels), sem)]
+        template = self.meta.spec.row_template()
+        rows = rows.select(*template.keys(True, True), strict=True)
+        for name in _leaf_names(template):
+            rows.set(_key(name), rows.get(_key(name)).to(template.get(_key(name)).dtype))
+        self.storage.set(torch.arange(start, start + n), rows)
+        if self.data is None:
+            self.data = self.storage._storage  # memmap created by LazyMemmapStorage on its first write
+        for name in _leaf_names(template):
+            self.meta.checksums[name] = _crc(rows.get(_key(name)), self.meta.checksums.get(name, 0))
+        ep = Episode(episode_id, task, int(index), int(seed), int(variation), instruction, start, n,
+                     int(rows[IS_KEYFRAME].sum()))
+        self.meta.episodes.append(ep)
+        self.meta.committed_rows = start + n
+        # vocabularies first: a committed row never points at an id missing from them
+        self.instructions.save()
+        self.semantics.save()
+        self._commit_metadata()
+        return ep
+
+    def _commit_metadata(self) -> None:
+        self._flush()
+        atomic_write_json(self.root / METADATA, self.meta.to_json())
+
+    def _flush(self) -> None:
+        if self.data is None:
+            return
+        for leaf in self.data.values(True, True):
+            mm = getattr(leaf, "_memmap_array", None) or getattr(leaf, "_array", None)
+            if mm is not None and hasattr(mm, "flush"):
+                mm.flush()
+
+
+# =========================================================================================
+# Loading
+# =========================================================================================
+class TaskUniformSampler(Sampler):
+    """Samples tasks in equal proportion (PerAct ``task_uniform``), then rows uniformly within the task.
+
+    A batch of size B holds ``B // T`` rows of each of the T tasks (the remainder goes to random tasks).
+    """
+
+    def __init__(self, task_ids: torch.Tensor, generator: torch.Generator | None = None):
+        super().__init__()
+        self.generator = generator
+        ids = task_ids.reshape(-1).long()
+        self.tasks = torch.unique(ids)
+        self.rows_per_task = [torch.nonzero(ids == t).reshape(-1) for t in self.tasks]
+
+    def sample(self, storage, batch_size: int):
+        T = len(self.tasks)
+        per = batch_size // T
+        counts = torch.full((T,), per, dtype=torch.long)
+        extra = torch.randperm(T, generator=self.generator)[: batch_size - per * T]
+        counts[extra] += 1
+        idx = []
+        for rows, c in zip(self.rows_per_task, counts.tolist(), strict=True):
+            if c:
+                idx.append(rows[torch.randint(len(rows), (c,), generator=self.generator)])
+        index = torch.cat(idx)
+        return index[torch.randperm(len(index), generator=self.generator)], {}
+
+    def _empty(self):
+        pass
+
+    def dumps(self, path):
+        pass
+
+    def loads(self, path):
+        pass
+
+    def state_dict(self):
+        return {}
+
+    def load_state_dict(self, state_dict):
+        pass
+
+
+@dataclass
+class SE3AugmentationConfig:
+    """PerAct's SE(3) augmentation (``voxel/augmentation.py``): translation up to ``xyz_fraction`` of the bounds
+    range per axis, yaw up to ``yaw_deg`` in ``yaw_step_deg`` steps, about the keyframe gripper position."""
+
+    xyz_fraction: tuple[float, float, float] = (0.125, 0.125, 0.125)
+    yaw_deg: float = 45.0
+    yaw_step_deg: float = 5.0
+    bounds: tuple[float, ...] = SCENE_BOUNDS
+    max_tries: int = 100
+
+
+class SE3Augmentation:
+    """Sample-time transform: perturbs every 3D quantity of a batch and recomputes the action labels.
+
+    The perturbation ``T = Trans(p + t) Rz(yaw) Trans(-p)`` (``p`` the action position) is applied to camera and
+    neural-field extrinsics (so back-projected point clouds move with it), the TCP pose and the action pose.
+    Labels (rotation bins) are recomputed from the perturbed pose; a sample is retried while the perturbed action
+    leaves the bounds (after ``max_tries`` it is left unperturbed).
+    """
+
+    def __init__(self, config: SE3AugmentationConfig | None = None, generator: torch.Generator | None = None):
+        self.config = config or SE3AugmentationConfig()
+        self.generator = generator
+
+    def perturbations(self, positions: np.ndarray) -> np.ndarray:
+        """One 4x4 world transform per action position (batch ``[B, 3]`` -> ``[B, 4, 4]``)."""
+        c = self.config
+        b = np.asarray(c.bounds, dtype=np.float64)
+        span = (b[3:] - b[:3]) * np.asarray(c.xyz_fraction)
+        steps = int(round(c.yaw_deg / c.yaw_step_deg))
+        out = np.tile(np.eye(4), (len(positions), 1, 1))
+        for i, p in enumerate(positions):
+            for _ in range(c.max_tries):
+                u = torch.rand(3, generator=self.generator).double().numpy() * 2.0 - 1.0
+                t = span * u
+                k = int(torch.randint(-steps, steps + 1, (1,), generator=self.generator))
+                if bool(in_bounds(p + t, b)):
+                    yaw = np.radians(k * c.yaw_step_deg)
+                    R = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+                    out[i, :3, :3] = R
+                    out[i, :3, 3] = p + t - R @ p
+                    break
+        return out
+
+    def __call__(self, batch: TensorDictBase) -> TensorDictBase:
+        pos = batch[K.ACTION, K.POSITION].double().numpy().reshape(-1, 3)
+        T = self.perturbations(pos)
+        Tt = torch.from_numpy(T).float()
+        B = len(pos)
+        R, t = Tt[:, :3, :3], Tt[:, :3, 3]
+        yaw = np.arctan2(T[:, 1, 0], T[:, 0, 0])
+        q_yaw = np.stack([np.cos(yaw / 2), np.zeros(B), np.zeros(B), np.sin(yaw / 2)], axis=-1)
+
+        def move_pose(p, q):
+            p2 = (R @ p.unsqueeze(-1)).squeeze(-1) + t
+            q2 = torch.from_numpy(quat_multiply(q_yaw, q.double().numpy())).float()
+            q2 = torch.where(q2[:, :1] < 0, -q2, q2)
+            return p2, q2
+
+        p2, q2 = move_pose(batch[K.ACTION, K.POSITION].float(), batch[K.ACTION, K.QUATERNION])
+        batch[K.ACTION, K.POSITION] = p2
+        batch[K.ACTION, K.QUATERNION] = q2
+        batch[K.ACTION, ROT_BINS] = torch.from_numpy(quat_to_discrete_euler(q2.double().numpy()))
+        ee = batch[K.EE_POSE]
+        ep, eq = move_pose(ee[:, :3].float(), ee[:, 3:])
+        batch[K.EE_POSE] = torch.cat([ep, eq], dim=-1)
+        for cam in batch[K.CAMERAS].keys():
+            batch[K.CAMERAS, cam, K.EXTRINSICS] = Tt @ batch[K.CAMERAS, cam, K.EXTRINSICS]
+        if K.NERF in batch.keys():
+            batch[K.NERF, K.EXTRINSICS] = Tt[:, None] @ batch[K.NERF, K.EXTRINSICS]
+        batch["se3_perturbation"] = Tt
+        return batch
+
+
+def rotation_bins_to_quaternion(bins: torch.Tensor) -> torch.Tensor:
+    """Label bins ``[B, 3]`` back to quaternions (wxyz), PerAct's inverse discretization."""
+    return torch.from_numpy(discrete_euler_to_quat(bins.numpy())).float()
+
+
+class DemoDataset:
+    """An opened dataset: metadata, vocabularies, memory-mapped rows and a ready-to-sample replay buffer."""
+
+    def __init__(self, root, meta, data, buffer, instructions, semantics):
+        self.root, self.meta, self.data, self.buffer = root, meta, data, buffer
+        self.instructions: list[str] = instructions
+        self.semantic_labels: list[str] = semantics
+
+    def __len__(self) -> int:
+        return self.meta.committed_rows
+
+    def instruction(self, instruction_id: int) -> str:
+        return self.instructions[int(instruction_id)]
+
+    def sample(self, batch_size: int | None = None) -> TensorDictBase:
+        return self.buffer.sample(batch_size)
+
+
+def load_demos(root: str | os.PathLike, *, batch_size: int | None = None, task_uniform: bool = True,
+               se3_augmentation: SE3AugmentationConfig | bool | None = None, tasks: list[str] | None = None,
+               keyframes_only: bool = False, seed: int | None = None, verify: bool = True) -> DemoDataset:
+    """Open ``root`` as a :class:`DemoDataset` whose ``.buffer`` is a ``TensorDictReplayBuffer`` ready to sample.
+
+    Args:
+        batch_size: default batch size of ``buffer.sample()``.
+        task_uniform: every batch holds the tasks in equal proportion (PerAct ``task_uniform``).
+        se3_augmentation: PerAct SE(3) augmentation at sample time (``True`` for the defaults).
+        tasks: restrict to these task names (default: all tasks of the dataset).
+        keyframes_only: drop PerAct demo-augmentation rows.
+        seed: seed of the sampler and augmentation generator.
+        verify: check per-field checksums of the committed rows (reads the whole dataset once).
+    """
+    root = Path(root)
+    meta = read_metadata(root)
+    for f in (INSTRUCTIONS, SEMANTICS):
+        if not (root / f).exists():
+            raise DatasetError(f"{root / f}: missing vocabulary file")
+    instructions = json.loads((root / INSTRUCTIONS).read_text())
+    semantics = json.loads((root / SEMANTICS).read_text())
+    if meta.committed_rows == 0:
+        raise DatasetError(f"{root / METADATA}: the dataset has no committed demos")
+    data = _open_storage(root, meta, verify)[: meta.committed_rows]
+    if max(int(data[INSTRUCTION_ID].max()), 0) >= len(instructions):
+        raise DatasetError(f"{root / INSTRUCTIONS}: has {len(instructions)} entries but rows use larger ids")
+    mask = torch.ones(len(data), dtype=torch.bool)
+    if tasks is not None:
+        from .registry import task_id
+
+        wanted = torch.tensor([task_id(t) for t in tasks])
+        mask &= torch.isin(data[K.TASK_ID].reshape(-1), wanted)
+    if keyframes_only:
+        mask &= data[IS_KEYFRAME].reshape(-1)
+    if not bool(mask.all()):
+        data = data[mask]  # copies the selected rows into memory
+    if len(data) == 0:
+        raise DatasetError(f"{root}: no rows left after selecting tasks={tasks} keyframes_only={keyframes_only}")
+    generator = torch.Generator().manual_seed(seed) if seed is not None else None
+    sampler = TaskUniformSampler(data[K.TASK_ID], generator) if task_uniform else RandomSampler()
+    transform = None
+    if se3_augmentation:
+        cfg = se3_augmentation if isinstance(se3_augmentation, SE3AugmentationConfig) else None
+        transform = SE3Augmentation(cfg, generator)
+    buffer = TensorDictReplayBuffer(storage=TensorStorage(data), sampler=sampler, batch_size=batch_size,
+                                    transform=transform, generator=generator)
+    return DemoDataset(root, meta, data, buffer, instructions, semantics)
+
+
+__all__ = [
+    "DatasetError", "DatasetSpec", "DemoDataset", "DemoWriter", "SE3Augmentation", "SE3AugmentationConfig",
+    "TaskUniformSampler", "load_demos", "read_metadata", "NUM_ROTATION_BINS", "rotation_bins_to_quaternion",
+]

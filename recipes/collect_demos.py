@@ -1,0 +1,30 @@
+"""Collect expert demos for a list of tasks into a TorchRL replay buffer on disk (resumable, crash-safe).
+
+    python recipes/collect_demos.py tasks=all demos_per_task=10 workers=2 seed=0 out=DIR
+
+Re-running into an existing DIR adds only what is missing. Writes ``DIR/collect_stats.json``
+(``demos``, ``workers``, ``demos_per_minute``, ``bytes_per_transition``). Open the result with
+``nsactor.envs.dataset.load_demos(DIR)``.
+"""
+
+from __future__ import annotations
+
+import hydra
+from nsactor.envs import resolve_tasks
+from nsactor.envs.collection import CollectionConfig, collect_demos
+from omegaconf import DictConfig
+
+
+@hydra.main(config_path=".", config_name="collect_demos", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    stats = collect_demos(CollectionConfig(
+        tasks=resolve_tasks(cfg.tasks), demos_per_task=int(cfg.demos_per_task), out=str(cfg.out),
+        workers=int(cfg.workers), seed=int(cfg.seed), cameras=tuple(cfg.cameras), image_size=int(cfg.image_size),
+        nerf_views=int(cfg.nerf_views), nerf_image_size=int(cfg.nerf_image_size),
+        augment_every=int(cfg.augment_every), max_keyframes=int(cfg.max_keyframes), progress=bool(cfg.progress),
+    ))
+    print(" ".join(f"{k}={v:.2f}" if isinstance(v, float) else f"{k}={v}" for k, v in stats.items()))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,24 @@
+# python recipes/collect_demos.py tasks=all demos_per_task=10 workers=2 seed=0 out=DIR
+tasks: train            # 'all', 'train' (the ten training tasks), 'eval_only', a name or a list [a,b]
+demos_per_task: 10
+workers: 2
+seed: 0
+out: data/demos
+cameras: [front]        # policy cameras stored for voxelization (GNFactor/NSactor: front only)
+image_size: 128
+nerf_views: 19          # extra neural-field views per keyframe (paper: 19)
+nerf_image_size: 128
+augment_every: 0        # PerAct demo augmentation: every n-th dense frame (PerAct: 10); 0 = off
+max_keyframes: 25
+progress: true
+
+hydra:
+  run:
+    dir: .
+  output_subdir: null
+  job:
+    chdir: false
+defaults:
+  - _self_
+  - override hydra/job_logging: none
+  - override hydra/hydra_logging: none
