@@ -155,7 +155,8 @@ def collect_demos(cfg: CollectionConfig) -> dict:
             return None
 
         assigned = [next_job() for _ in range(W)]
-        reset = TensorDict({K.TASK_ID: torch.tensor([[task_id(a[0]) if a else task_id(cfg.tasks[0])] for a in assigned]),
+        first_ids = [[task_id(a[0]) if a else task_id(cfg.tasks[0])] for a in assigned]
+        reset = TensorDict({K.TASK_ID: torch.tensor(first_ids),
                             K.EPISODE_SEED: torch.tensor([[a[2] if a else 0] for a in assigned])}, batch_size=[W])
         td = env.reset(reset)
         t_ready = time.perf_counter()  # throughput is measured once the workers are up
