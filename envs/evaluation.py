@@ -111,8 +111,8 @@ def evaluate_policy(policy_factory: Callable[[], object], cfg: EvalConfig,
     current = ctx.Array("d", [-1.0, 0.0] * cfg.workers, lock=False)  # per worker: running job id, start time
     for j, job in enumerate(job_list):
         jobs.put((j, *job))
-    args = (jobs, results, current, policy_factory, tuple(cfg.tasks), cfg.env_kwargs, cfg.max_keyframes, cfg.torch_threads,
-            episode_hook)
+    args = (jobs, results, current, policy_factory, tuple(cfg.tasks), cfg.env_kwargs, cfg.max_keyframes,
+            cfg.torch_threads, episode_hook)
 
     def spawn(w):
         p = ctx.Process(target=_worker, args=(w, *args), daemon=True)
