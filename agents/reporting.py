@@ -1,0 +1,172 @@
+"""Result tables in the paper's layout (Tables I-III), a per-task bar chart and training curves.
+
+A *run* is one seed of one method: ``{"method", "seed", "final": {task: rate}, "history": [{"step", "tasks":
+{task: rate}}], "generalization": {task: rate}, "demos_per_task", "steps", "episodes_per_task",
+"generalization_episodes"}``. Table I uses the final checkpoint, Table II the best evaluated checkpoint per task
+(RLBench papers do both; the rule is stated under each table), Table III the final checkpoint on the unseen
+variants. Means and standard deviations are over seeds (population std, as +-0.0 for a single seed).
+"""
+
+from __future__ import annotations
+
+import csv
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+# (registered task, column label of the paper's Table I)
+TABLE_COLUMNS = (
+    ("turn_tap", "turn tap"),
+    ("reach_and_drag", "drag stick"),
+    ("open_fridge", "open fridge"),
+    ("put_item_in_drawer", "put in drawer"),
+    ("sweep_to_dustpan_of_size", "sweep to dustpan"),
+    ("meat_off_grill", "meat off grill"),
+    ("phone_on_base", "phone on base"),
+    ("place_wine_at_rack_location", "place wine"),
+    ("slide_block_to_color_target", "slide block"),
+    ("put_money_in_safe", "put in safe"),
+)
+GENERALIZATION_COLUMNS = (
+    ("reach_and_drag_distractor", "drag (D)"),
+    ("slide_block_large", "slide (L)"),
+    ("slide_block_small", "slide (S)"),
+    ("turn_tap_new_position", "turn (N)"),
+)
+
+
+def _cell(values: list[float]) -> str:
+    if not values:
+        return "-"
+    v = 100.0 * np.asarray(values, dtype=np.float64)
+    return f"{v.mean():.1f}±{v.std():.1f}"
+
+
+def _table(runs_by_method: dict[str, list[dict]], columns, pick) -> list[str]:
+    present = [(t, label) for t, label in columns if any(t in pick(r) for rs in runs_by_method.values() for r in rs)]
+    if not present:
+        return ["(no tasks of this table were evaluated)"]
+    header = "| Method | " + " | ".join(label for _, label in present) + " | Average |"
+    lines = [header, "|" + "---|" * (len(present) + 2)]
+    for method, runs in runs_by_method.items():
+        cells = []
+        for t, _ in present:
+            cells.append(_cell([pick(r)[t] for r in runs if t in pick(r)]))
+        per_seed_avg = [np.mean([pick(r)[t] for t, _ in present if t in pick(r)]) for r in runs
+                        if any(t in pick(r) for t, _ in present)]
+        avg = _cell(per_seed_avg) if per_seed_avg else "-"
+        lines.append(f"| {method} | " + " | ".join(cells) + f" | {avg} |")
+    return lines
+
+
+def _best(run: dict) -> dict[str, float]:
+    best: dict[str, float] = defaultdict(float)
+    for point in run.get("history", []):
+        for t, v in point["tasks"].items():
+            best[t] = max(best[t], v)
+    for t, v in run.get("final", {}).items():
+        best[t] = max(best[t], v)
+    return dict(best)
+
+
+def results_markdown(runs: list[dict], title: str = "NSactor results") -> str:
+    by_method: dict[str, list[dict]] = defaultdict(list)
+    for r in runs:
+        by_method[r["method"]].append(r)
+    r0 = runs[0]
+    seeds = sorted({r["seed"] for r in runs})
+    setup = (f"{r0['demos_per_task']} demos per task, {r0['steps']} training steps, seeds {seeds} "
+             f"({len(seeds)} seed{'s' if len(seeds) > 1 else ''}), success rates in % as mean±std over seeds")
+    out = [f"# {title}", ""]
+    out += ["## Table I: multi-task performance (final checkpoint)", "",
+            f"{setup}; {r0['episodes_per_task']} evaluation episodes per task and seed, fixed episode seeds.", ""]
+    out += _table(by_method, TABLE_COLUMNS, lambda r: r.get("final", {}))
+    out += ["", "## Table II: best checkpoint per task", "",
+            f"{setup}; per task, the best of the checkpoints evaluated during training "
+            f"({r0['episodes_per_task']} episodes each for the final one; intermediate evaluations may use fewer, "
+            "see the run's eval history).", ""]
+    out += _table(by_method, TABLE_COLUMNS, _best)
+    out += ["", "## Table III: generalization to unseen variations (final checkpoint)", "",
+            f"{setup}; {r0.get('generalization_episodes', 0)} episodes per variant and seed; these tasks are never "
+            "used for training (D: extra distractor, L: larger block, S: smaller block, N: new tap position).", ""]
+    out += _table(by_method, GENERALIZATION_COLUMNS, lambda r: r.get("generalization", {}))
+    out += ["", "Numbers are from our MuJoCo rebuild of the RLBench tasks, not from RLBench itself, so they are not "
+            "directly comparable with the paper's PerAct/GNFactor/DNAct rows.", ""]
+    return "\n".join(out)
+
+
+def bar_chart(runs: list[dict], path: str | Path) -> None:
+    """Per-task final success (mean and std over seeds), one bar group per task, one bar per method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    by_method: dict[str, list[dict]] = defaultdict(list)
+    for r in runs:
+        by_method[r["method"]].append(r)
+    tasks = [(t, label) for t, label in TABLE_COLUMNS + GENERALIZATION_COLUMNS
+             if any(t in r.get("final", {}) or t in r.get("generalization", {}) for r in runs)]
+    fig, ax = plt.subplots(figsize=(max(6, 1.1 * len(tasks)), 4))
+    width = 0.8 / max(len(by_method), 1)
+    for k, (method, rs) in enumerate(by_method.items()):
+        means, stds = [], []
+        for t, _ in tasks:
+            vals = [100 * (r.get("final", {}) | r.get("generalization", {}))[t] for r in rs
+                    if t in (r.get("final", {}) | r.get("generalization", {}))]
+            means.append(np.mean(vals) if vals else 0.0)
+            stds.append(np.std(vals) if vals else 0.0)
+        x = np.arange(len(tasks)) + k * width
+        ax.bar(x, means, width, yerr=stds, capsize=2, label=method)
+    ax.set_xticks(np.arange(len(tasks)) + width * (len(by_method) - 1) / 2)
+    ax.set_xticklabels([label for _, label in tasks], rotation=35, ha="right")
+    ax.set_ylabel("success rate (%)")
+    ax.set_ylim(0, 100)
+    ax.legend()
+    ax.set_title("per-task success (final checkpoint)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def read_csv_logger(log_dir: str | Path) -> dict[str, list[tuple[int, float]]]:
+    """Scalars written by TorchRL's ``CSVLogger``: ``scalars/<name>.csv`` of ``step,value`` rows, keyed by name
+    (e.g. ``train/loss_trans``)."""
+    series: dict[str, list[tuple[int, float]]] = {}
+    for f in sorted(Path(log_dir).rglob("*.csv")):
+        parts = f.with_suffix("").parts
+        name = "/".join(parts[parts.index("scalars") + 1:]) if "scalars" in parts else f.stem
+        rows = []
+        with open(f) as fh:
+            for row in csv.reader(fh):
+                try:
+                    rows.append((int(float(row[0])), float(row[1])))
+                except (ValueError, IndexError):
+                    continue
+        if rows:
+            series[name] = sorted(rows)
+    return series
+
+
+def training_curves(series: dict[str, list[tuple[int, float]]], path: str | Path, keys: list[str] | None = None,
+                    title: str = "training") -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    keys = [k for k in (keys or sorted(series)) if k in series]
+    if not keys:
+        return
+    fig, axes = plt.subplots(len(keys), 1, figsize=(7, 1.9 * len(keys)), sharex=True, squeeze=False)
+    for ax, k in zip(axes[:, 0], keys, strict=True):
+        steps, vals = zip(*series[k], strict=True)
+        ax.plot(steps, vals, lw=1)
+        ax.set_ylabel(k.split("/")[-1], fontsize=8)
+        ax.grid(alpha=0.3)
+    axes[-1, 0].set_xlabel("step")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
