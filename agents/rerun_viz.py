@@ -15,7 +15,6 @@ from pathlib import Path
 import numpy as np
 import rerun as rr
 import torch
-
 from nsactor.envs import keys as K
 from nsactor.envs.geometry import SCENE_BOUNDS, voxel_index_to_point, wxyz_to_xyzw
 
