@@ -395,9 +395,9 @@ class KeyframeExecutor:
         self._graspable_welds = dict(welds)
 
     def _magic_attach(self) -> None:
+        # RLBench attaches every registered graspable its grasp sensor detects (any part inside the sensor).
         for body, eq in self._graspable_welds.items():
-            pos, _ = self.sim.body_pose(body)
-            if self.sim.contains_point("panda/grasp_zone", pos):
+            if self.sim.overlaps(body, "panda/grasp_zone"):
                 self._activate_weld(body, eq)
 
     def _activate_weld(self, body: str, eq: int) -> None:

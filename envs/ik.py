@@ -118,7 +118,7 @@ class PandaIK:
         return (p_err <= tol_pos and r_err <= tol_rot), iters
 
     # ------------------------------------------------------------------------------------------
-    def solve(self, qpos_full: np.ndarray, pos, quat, max_iters: int = 150, restarts: bool = True) -> IKResult:
+    def solve(self, qpos_full: np.ndarray, pos, quat, max_iters: int = 200, restarts: bool = True) -> IKResult:
         """Converge to a goal TCP pose from the current full configuration (restart from home if needed)."""
         total = 0
         starts = [qpos_full.copy()]
@@ -141,7 +141,7 @@ class PandaIK:
         return best
 
     def track(self, qpos_full: np.ndarray, poses: list[tuple[np.ndarray, np.ndarray]], avoid_collisions: bool,
-              iters_per_pose: int = 4, final_iters: int = 150) -> tuple[np.ndarray, IKResult]:
+              iters_per_pose: int = 4, final_iters: int = 200) -> tuple[np.ndarray, IKResult]:
         """Follow Cartesian poses; returns the joint path [N, 7] and the result at the last pose."""
         self._set_state(qpos_full)
         limits = list(self.limits)

@@ -225,7 +225,7 @@ class Sim:
     def joint_turned(self, joint: str, threshold: float) -> bool:
         """RLBench JointCondition: ``|q - q0| > threshold`` with q0 recorded at episode start."""
         q0 = self.initial_joint_qpos.get(joint, 0.0)
-        return abs(self.joint_qpos(joint) - q0) > threshold
+        return bool(abs(self.joint_qpos(joint) - q0) > threshold)
 
     def in_contact(self, geoms_a, geoms_b) -> bool:
         a, b = set(geoms_a), set(geoms_b)

@@ -1,0 +1,54 @@
+import pytest
+import torch
+from nsactor.modules.unet3d import UNet3D, UNet3DConfig
+
+
+def test_paper_size_shape():
+    # 100 -> 50 -> 25 -> 13 and back: the odd 25/13 levels need output_padding 0, the others 1.
+    net = UNet3D(UNet3DConfig()).eval()
+    with torch.no_grad():
+        out = net(torch.randn(1, 10, 100, 100, 100))
+    assert out.shape == (1, 128, 100, 100, 100)
+    assert torch.isfinite(out).all()
+
+
+@pytest.mark.parametrize("size", [(13, 13, 13), (48, 48, 48), (9, 16, 11)])
+def test_small_and_anisotropic_shapes(size):
+    net = UNet3D(UNet3DConfig(out_channels=32))
+    out = net(torch.randn(2, 10, *size))
+    assert out.shape == (2, 32, *size)
+
+
+def test_gnfactor_parameter_count():
+    # GNFactor's layers with channels (8,16,32,64) and a 1x1 head to 128: 293,616 conv weights (its
+    # "0.58M" comment is off by 2x) + our GroupNorm affine params (2 * (8+16+16+32+32+64+64+32+16+8)).
+    net = UNet3D(UNet3DConfig())
+    assert sum(p.numel() for p in net.parameters()) == 293_616 + 2 * 288
+
+
+@pytest.mark.parametrize("norm", ["group", "none"])
+def test_gradients_reach_every_parameter(norm):
+    net = UNet3D(UNet3DConfig(out_channels=8, norm=norm))
+    x = torch.randn(2, 10, 12, 12, 12, requires_grad=True)
+    net(x).square().mean().backward()
+    assert x.grad is not None and x.grad.abs().sum() > 0
+    for name, p in net.named_parameters():
+        assert p.grad is not None and p.grad.abs().sum() > 0, name
+
+
+def test_batch_independence_with_group_norm():
+    # GroupNorm statistics are per sample: an item's output does not depend on its batch mates.
+    net = UNet3D(UNet3DConfig(out_channels=8))
+    x = torch.randn(3, 10, 8, 8, 8)
+    torch.testing.assert_close(net(x)[:1], net(x[:1]), atol=1e-5, rtol=1e-5)
+
+
+def test_bad_config_and_input():
+    with pytest.raises(ValueError, match="norm_groups"):
+        UNet3DConfig(channels=(6, 16, 32, 64))
+    with pytest.raises(ValueError, match="norm"):
+        UNet3DConfig(norm="batch")
+    with pytest.raises(ValueError, match="channels"):
+        UNet3DConfig(channels=(8, 16, 32))
+    with pytest.raises(ValueError, match=r"\[B, 10"):
+        UNet3D(UNet3DConfig())(torch.zeros(1, 3, 8, 8, 8))
