@@ -1,8 +1,10 @@
-"""meat_off_grill specifics: only the named meat counts, it must be released, the meat rests on the grate."""
+"""meat_off_grill specifics: only the named meat counts, it must be released, the meat rests on the grate; the
+scene-centred base placement (shared with the other pick-and-place tasks) keeps the yaw uniform."""
 
 import numpy as np
 import pytest
 from nsactor.envs import make_env
+from nsactor.envs.placement import centered_base_pose, world_xy
 from nsactor.envs.tasks.meat_off_grill import CHICKEN_R, GRATE_Z, SIDE_REL, STEAK_HALF
 
 
@@ -48,3 +50,19 @@ def test_placements_keep_the_scene_in_bounds_and_reach(env):
     for _ in range(50):
         pos, yaw = env.task.sample_base_pose(rng)
         assert env.task._placeable(pos, yaw)
+
+
+def test_centered_base_pose_keeps_the_yaw_uniform_and_honours_accept():
+    rng = np.random.default_rng(0)
+    center_rel = (0.1, -0.2)
+    accept = lambda pos, yaw: world_xy(pos, yaw, [center_rel])[0, 1] > 0.0  # noqa: E731
+    yaws = []
+    for _ in range(200):
+        pos, yaw = centered_base_pose(rng, center_rel, ((0.1, 0.3), (-0.2, 0.2)), (-1.0, 1.0), accept)
+        c = world_xy(pos, yaw, [center_rel])[0]
+        assert 0.1 <= c[0] <= 0.3 and 0.0 < c[1] <= 0.2
+        yaws.append(yaw)
+    assert min(yaws) < -0.8 and max(yaws) > 0.8
+    a = centered_base_pose(np.random.default_rng(3), center_rel, ((0.1, 0.3), (-0.2, 0.2)), (-1.0, 1.0), accept)
+    b = centered_base_pose(np.random.default_rng(3), center_rel, ((0.1, 0.3), (-0.2, 0.2)), (-1.0, 1.0), accept)
+    np.testing.assert_array_equal(a[0], b[0])
