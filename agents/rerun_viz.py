@@ -103,3 +103,29 @@ def rrd_entities(path: str | Path) -> set[str]:
 
     schema = RrdReader(str(path)).store().schema()
     return {str(line).split("Entity path: ")[1].strip() for line in str(schema).splitlines() if "Entity path:" in line}
+
+
+class RerunEpisodeLogger:
+    """Evaluation episode hook (picklable): one ``.rrd`` per episode, ``<task>_<index>.rrd`` in ``folder``."""
+
+    def __init__(self, folder: str | Path):
+        self.folder = str(folder)
+
+    def __call__(self, result, rollout) -> None:
+        name = f"{result.task}_{result.index:03d}"
+        log_episode(rollout, Path(self.folder) / f"{name}.rrd", name, result.success, result.instruction)
+
+
+def show_recordings(folder: str | Path, mode: str = "spawn") -> None:
+    """Open the saved recordings: ``spawn`` a native viewer, or ``serve`` them to a web viewer."""
+    import shutil
+    import subprocess
+
+    files = sorted(str(p) for p in Path(folder).glob("*.rrd"))
+    exe = shutil.which("rerun")
+    if not files or exe is None:
+        print(f"no recordings in {folder} or no rerun viewer on PATH")
+        return
+    args = [exe, *files] if mode == "spawn" else [exe, "--web-viewer", *files]
+    print("opening:", " ".join(args[:3]), "..." if len(args) > 3 else "")
+    subprocess.Popen(args)

@@ -7,7 +7,6 @@ free; ours is fixed here), then the evaluation-only generalization variants of T
 from __future__ import annotations
 
 import importlib
-import importlib.util
 
 TASK_MODULES = (
     "slide_block_to_color_target",
@@ -26,7 +25,5 @@ TASK_MODULES = (
 def load_task_classes() -> list:
     classes = []
     for name in TASK_MODULES:
-        if importlib.util.find_spec(f"{__name__}.{name}") is None:  # TODO(tasks): remove once all ten exist
-            continue
         classes.extend(importlib.import_module(f"{__name__}.{name}").TASKS)
     return classes

@@ -1,0 +1,206 @@
+"""Multi-task behaviour cloning of NSactor: collect demos, pretrain the tokenizer, train, evaluate, report.
+
+    python recipes/bc_multitask.py                                  # the embedded default (2-core CPU, <= 1 h)
+    python recipes/bc_multitask.py model.predictor=none             # GNFactor-like ablation
+    python recipes/bc_multitask.py demos_per_task=2 train.steps=20 eval.episodes_per_task=2 out=/tmp/smoke
+    python recipes/bc_multitask.py resume=true out=runs/bc_multitask # continue a killed run
+
+The run folder (``out``) receives ``checkpoints/`` (atomic, every ``train.checkpoint_every`` steps and at the
+end), ``logs/`` (TorchRL logger), ``eval.json`` (final checkpoint), ``results.md`` (Tables I-III), the bar
+chart and training curves, and with ``rerun=save`` one ``.rrd`` per evaluated episode.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import time
+from pathlib import Path
+
+import hydra
+import torch
+from nsactor.agents.checkpoint import load_checkpoint, set_rng_state
+from nsactor.agents.nsactor import NSactorConfig, NSactorLoss, attach_language, count_parameters, lang_table
+from nsactor.agents.nsactor import make_optimizer as make_lamb
+from nsactor.agents.reporting import bar_chart, read_csv_logger, results_markdown, training_curves
+from nsactor.agents.rerun_viz import RerunEpisodeLogger, show_recordings
+from nsactor.agents.training import (
+    build_agent,
+    dataset_for_training,
+    language_encoder,
+    load_policy,
+    make_dataset,
+    make_tokenizer,
+    save_training_checkpoint,
+)
+from nsactor.envs import eval_only_tasks, resolve_tasks
+from nsactor.envs.evaluation import EvalConfig, evaluate_policy
+from nsactor.envs.utils import atomic_write_json
+from omegaconf import DictConfig, OmegaConf
+from torchrl.record.loggers import get_logger
+from tqdm import tqdm
+
+
+# --------------------------------------------------------------------------------------------
+def make_env_config(eval_cfg: DictConfig, data_cfg: DictConfig, tasks: list[str], episodes: int) -> EvalConfig:
+    """Evaluation envs: the policy cameras at the training image size, no extra views."""
+    return EvalConfig(tasks=tasks, episodes_per_task=episodes, workers=int(eval_cfg.workers), seed=int(eval_cfg.seed),
+                      max_keyframes=int(eval_cfg.max_keyframes),
+                      env_kwargs=dict(cameras=tuple(data_cfg.cameras), image_size=int(data_cfg.image_size),
+                                      nerf_views=0))
+
+
+def make_buffer(cfg: DictConfig, tasks: list[str]):
+    root = make_dataset(cfg.data, tasks, int(cfg.demos_per_task), int(cfg.data.seed), progress=cfg.progress)
+    return dataset_for_training(root, cfg.train, int(cfg.seed))
+
+
+def make_model(cfg: DictConfig, dataset, out: Path):
+    model_cfg = NSactorConfig.preset(cfg.model.preset, predictor=cfg.model.predictor, cameras=tuple(cfg.data.cameras))
+    tokenizer, tok_info = make_tokenizer(cfg.tokenizer, model_cfg, dataset, out, int(cfg.seed), progress=cfg.progress)
+    actor, loss = build_agent(model_cfg, dataset.semantic_labels, tokenizer)
+    return model_cfg, actor, loss, tok_info
+
+
+def make_optimizer(train_cfg: DictConfig, loss):
+    return make_lamb(loss, lr=float(train_cfg.lr), weight_decay=float(train_cfg.weight_decay))
+
+
+def evaluate(checkpoint: Path, cfg: DictConfig, tasks: list[str], episodes: int, out: Path | None, rerun: str):
+    hook = RerunEpisodeLogger(out / "rerun") if (out is not None and rerun != "off") else None
+    factory = functools.partial(load_policy, str(checkpoint), hook is not None)
+    res = evaluate_policy(factory, make_env_config(cfg.eval, cfg.data, tasks, episodes), episode_hook=hook)
+    res["checkpoint"] = str(checkpoint)
+    return res
+
+
+# --------------------------------------------------------------------------------------------
+@hydra.main(config_path=".", config_name="bc_multitask", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    t_start = time.perf_counter()
+    torch.set_num_threads(int(cfg.threads))
+    torch.manual_seed(int(cfg.seed))
+    out = Path(cfg.out)
+    (out / "checkpoints").mkdir(parents=True, exist_ok=True)
+    last = out / "checkpoints" / "last.pt"
+    tasks = resolve_tasks(cfg.tasks)
+    timings = {}
+
+    dataset = make_buffer(cfg, tasks)
+    timings["data_s"] = time.perf_counter() - t_start
+    model_cfg, actor, loss, tok_info = make_model(cfg, dataset, out)
+    timings["tokenizer_s"] = time.perf_counter() - t_start - timings["data_s"]
+    optimizer = make_optimizer(cfg.train, loss)
+    table = lang_table(dataset.instructions, language_encoder())
+    generator = dataset.buffer._sampler.generator if hasattr(dataset.buffer._sampler, "generator") else None
+
+    step, metrics = 0, {"history": [], "train": {}}
+    if cfg.resume and last.exists():
+        ckpt = load_checkpoint(last)
+        loss.load_state_dict(ckpt["loss_state"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        step, metrics = int(ckpt["step"]), ckpt["metrics"]
+        set_rng_state(ckpt["rng"])
+        if generator is not None and ckpt["sampler_rng"] is not None:
+            generator.set_state(ckpt["sampler_rng"])
+        print(f"resumed from {last} at step {step}")
+    logger = None
+    if cfg.logger.backend:
+        logger = get_logger(cfg.logger.backend, logger_name=str(out / "logs"), experiment_name="train",
+                            wandb_kwargs={"project": cfg.logger.project})
+        if step == 0:
+            logger.log_hparams(OmegaConf.to_container(cfg, resolve=True))
+
+    def checkpoint(path: Path):
+        save_training_checkpoint(path, loss=loss, optimizer=optimizer, step=step, cfg=model_cfg, run_cfg=cfg,
+                                 sampler_generator=generator, metrics=metrics)
+
+    print(f"NSactor ({cfg.model.preset}, predictor={cfg.model.predictor}): {count_parameters(actor):,} parameters, "
+          f"{len(dataset):,} transitions of {len(tasks)} tasks")
+    loss.train()
+    t_train = time.perf_counter()
+    bar = tqdm(total=int(cfg.train.steps), initial=step, desc="train", disable=not cfg.progress)
+    while step < int(cfg.train.steps):
+        batch = attach_language(dataset.sample(), table)
+        losses = loss(batch)
+        total = NSactorLoss.total(losses)
+        optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        optimizer.step()
+        step += 1
+        bar.update(1)
+        if step % int(cfg.train.log_every) == 0 or step == int(cfg.train.steps):
+            scalars = {k: float(v.detach()) for k, v in losses.items()} | {"loss": float(total.detach()),
+                                                                  "lr": optimizer.param_groups[0]["lr"]}
+            metrics["train"] = scalars
+            bar.set_postfix(loss=f"{scalars['loss']:.3f}", acc_trans=f"{scalars['acc_trans']:.2f}")
+            if logger is not None:
+                logger.log_metrics({f"train/{k}": v for k, v in scalars.items()}, step=step)
+        if step % int(cfg.train.checkpoint_every) == 0 or step == int(cfg.train.steps):
+            checkpoint(last)
+        if int(cfg.train.eval_every) and step % int(cfg.train.eval_every) == 0 and step < int(cfg.train.steps):
+            path = out / "checkpoints" / f"step_{step}.pt"
+            checkpoint(path)
+            res = evaluate(path, cfg, tasks, int(cfg.train.eval_episodes), None, "off")
+            point = {"step": step, "tasks": {t: r["success_rate"] for t, r in res["tasks"].items()},
+                     "mean_success": res["mean_success"], "episodes_per_task": int(cfg.train.eval_episodes)}
+            metrics["history"].append(point)
+            checkpoint(last)
+            if logger is not None:
+                logger.log_metrics({"eval/mean_success": res["mean_success"]}, step=step)
+    bar.close()
+    timings["train_s"] = time.perf_counter() - t_train
+    final = out / "checkpoints" / "final.pt"
+    checkpoint(final)
+
+    t_eval = time.perf_counter()
+    res = evaluate(final, cfg, tasks, int(cfg.eval.episodes_per_task), out, str(cfg.rerun))
+    res["seed"] = int(cfg.eval.seed)
+    gen = None
+    gen_tasks = eval_only_tasks() if cfg.eval.generalization else []
+    if gen_tasks and int(cfg.eval.generalization_episodes) > 0:
+        gen = evaluate(final, cfg, gen_tasks, int(cfg.eval.generalization_episodes), out, str(cfg.rerun))
+        res["generalization"] = {t: r for t, r in gen["tasks"].items()}
+    timings["eval_s"] = time.perf_counter() - t_eval
+    timings["total_s"] = time.perf_counter() - t_start
+    res["timings"] = timings
+    atomic_write_json(out / "eval.json", {k: res[k] for k in ("checkpoint", "seed", "tasks", "mean_success",
+                                                               "episodes_per_second")} | {
+        "generalization": res.get("generalization", {}), "timings": timings, "episodes": res["episodes"],
+        "failed_by_error": res["failed_by_error"]})
+    if logger is not None:
+        logger.log_metrics({"eval/mean_success": res["mean_success"]}, step=step)
+
+    run = {"method": "NSactor" if cfg.model.predictor == "var" else f"predictor={cfg.model.predictor}",
+           "seed": int(cfg.seed), "final": {t: r["success_rate"] for t, r in res["tasks"].items()},
+           "history": metrics["history"],
+           "generalization": {t: r["success_rate"] for t, r in (gen or {"tasks": {}})["tasks"].items()},
+           "demos_per_task": int(cfg.demos_per_task), "steps": int(cfg.train.steps),
+           "episodes_per_task": int(cfg.eval.episodes_per_task),
+           "generalization_episodes": int(cfg.eval.generalization_episodes), "tokenizer": tok_info}
+    atomic_write_json(out / "run.json", run)
+    (out / "results.md").write_text(results_markdown([run]) + _timing_note(timings))
+    bar_chart([run], out / "success_per_task.png")
+    if cfg.logger.backend == "csv":
+        series = read_csv_logger(out / "logs")
+        training_curves(series, out / "training_losses.png",
+                        [k for k in series if k.startswith("train/loss")], title="training losses")
+        training_curves(series, out / "training_accuracy.png",
+                        [k for k in series if k.startswith("train/acc") or k.startswith("eval/")],
+                        title="training accuracy and evaluation success")
+    if cfg.rerun in ("spawn", "serve"):
+        show_recordings(out / "rerun", mode=str(cfg.rerun))
+    print(json.dumps({"mean_success": res["mean_success"], "tasks": {t: r["success_rate"] for t, r in
+                                                                     res["tasks"].items()}}, indent=1))
+    print(results_markdown([run]).split("## Table II")[0])
+    print(f"total wall time {timings['total_s'] / 60:.1f} min (data {timings['data_s']:.0f} s, tokenizer "
+          f"{timings['tokenizer_s']:.0f} s, train {timings['train_s']:.0f} s, eval {timings['eval_s']:.0f} s)")
+
+
+def _timing_note(t: dict) -> str:
+    return (f"\nWall time: {t['total_s'] / 60:.1f} min in total; demos {t['data_s']:.0f} s, tokenizer "
+            f"{t['tokenizer_s']:.0f} s, training {t['train_s']:.0f} s, evaluation {t['eval_s']:.0f} s.\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,70 @@
+# python recipes/bc_multitask.py                       (the embedded default: <= 60 min on a 2-core CPU)
+# python recipes/bc_multitask.py model.predictor=none  (the GNFactor-like ablation, same data/steps/seeds)
+seed: 0
+out: runs/bc_multitask        # run folder: checkpoints, logs, eval.json, results.md, PNGs, rerun files
+resume: false                 # continue a killed run from out/checkpoints/last.pt
+tasks: train                  # training tasks: 'train' = the ten paper tasks
+demos_per_task: 10
+progress: true
+threads: 2                    # torch threads for training
+
+data:                         # -> nsactor.agents.training.make_dataset
+  dir: null                   # default: <root>/demos_<hash of this group, tasks and seed>
+  root: data
+  seed: 0                     # demo scenes (fixed across training seeds, so seeds differ only in training)
+  workers: 2
+  cameras: [front]            # GNFactor/NSactor: the front RGB-D view only
+  image_size: 128
+  nerf_views: 19              # extra views for the neural feature field (paper: 19)
+  nerf_image_size: 64         # smaller than the policy images to keep the dataset and rendering cheap on CPU
+  augment_every: 10           # PerAct demo augmentation (every 10th dense frame); 0 = off
+
+tokenizer:                    # -> nsactor.agents.training.make_tokenizer
+  checkpoint: null            # our own tokenizer checkpoint (default: out/tokenizer.pt, pretrained if missing)
+  var_checkpoint: null        # VAR's public vae_ch160v4096z32.pth (paper preset only)
+  pretrain_steps: 400
+  batch_size: 32
+  lr: 1.0e-3
+  max_maps: 2048
+
+model:                        # -> nsactor.agents.nsactor.NSactorConfig.preset
+  preset: cpu                 # cpu | paper
+  predictor: var              # var (NSactor) | none (ablation)
+
+train:                        # -> the training loop
+  steps: 2000
+  batch_size: 8
+  lr: 5.0e-4                  # PerAct / GNFactor LAMB
+  weight_decay: 1.0e-6
+  task_uniform: true
+  se3_augmentation: true
+  use_augmentation_frames: true
+  checkpoint_every: 250
+  log_every: 25
+  eval_every: 1000            # intermediate evaluations (Table II best checkpoint); 0 = final only
+  eval_episodes: 5            # episodes per task of the intermediate evaluations
+
+eval:                         # -> nsactor.envs.evaluation.evaluate_policy
+  episodes_per_task: 25
+  workers: 2
+  seed: 1000                  # evaluation scenes are disjoint from the training demos' seeds
+  generalization: true        # Table III on the four unseen variants
+  generalization_episodes: 20
+  max_keyframes: 25
+
+logger:
+  backend: csv                # csv | tensorboard | wandb | '' (none)
+  project: nsactor
+
+rerun: off                    # off | save (out/rerun/*.rrd per evaluated episode) | spawn | serve
+
+hydra:
+  run:
+    dir: .
+  output_subdir: null
+  job:
+    chdir: false
+defaults:
+  - _self_
+  - override hydra/job_logging: none
+  - override hydra/hydra_logging: none
