@@ -40,7 +40,8 @@ class MultiTaskEnv(EnvBase):
 
     def _env(self, tid: int):
         if tid not in self._ids:
-            raise ValueError(f"task_id {tid} is not one of this env's tasks {dict(zip(self._ids, self.task_names, strict=True))}")
+            known = dict(zip(self._ids, self.task_names, strict=True))
+            raise ValueError(f"task_id {tid} is not one of this env's tasks {known}")
         if tid not in self._envs:
             self._envs[tid] = make_env(self.task_names[self._ids.index(tid)], **self._env_kwargs)
         return self._envs[tid]
