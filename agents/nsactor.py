@@ -79,6 +79,10 @@ class NSactorConfig:
         field: feature-field settings other than the sizes above.
         token_temperature: softmax temperature of the soft token embeddings.
         lambda_token: weight of the auxiliary VAR cross-entropy.
+        trans_label_sigma, rot_label_sigma: standard deviation (voxels / bins) of Gaussian-smoothed targets
+            for the translation and rotation cross-entropies (RVT-style heatmap targets); 0 keeps PerAct's
+            one-hot targets. The smoothed targets tell the model how far off a wrong voxel is, which matters
+            when a CPU budget allows only thousands of steps.
         cameras: policy cameras fused into the voxel grid (GNFactor/NSactor: front only).
         bounds: scene bounds (PerAct).
     """
@@ -95,11 +99,16 @@ class NSactorConfig:
     heads_hidden: int = 256
     heads_trans_hidden: int = 64
     heads_pool: str = "max_attn"
+    fusion_depth: int = 0
+    fusion_width: int = 64
+    fusion_patch: int = 4
     condenser_hidden: int = 64
     condenser_reduced: int = 8
     field: FeatureFieldConfig = field(default_factory=FeatureFieldConfig.paper)
     token_temperature: float = 1.0
     lambda_token: float = 0.1
+    trans_label_sigma: float = 0.0  # voxels; 0 = PerAct's one-hot translation target
+    rot_label_sigma: float = 0.0  # bins; 0 = one-hot rotation targets
     cameras: tuple[str, ...] = ("front",)
     bounds: tuple[float, ...] = SCENE_BOUNDS
 
@@ -169,7 +178,8 @@ class NSactorConfig:
     def heads_config(self) -> QHeadsConfig:
         return QHeadsConfig(in_channels=self.feature_channels, grid_size=self.grid_size, lang_dim=self.lang_dim,
                             proprio_dim=4, num_rotation_bins=NUM_ROTATION_BINS, trans_hidden=self.heads_trans_hidden,
-                            hidden=self.heads_hidden, pool=self.heads_pool)
+                            hidden=self.heads_hidden, pool=self.heads_pool, fusion_depth=self.fusion_depth,
+                            fusion_width=self.fusion_width, fusion_patch=self.fusion_patch)
 
     def condenser_config(self) -> CondenserConfig:
         groups = 8 if self.condenser_hidden % 8 == 0 else 1
@@ -284,7 +294,8 @@ class NSactorNet(nn.Module):
         targets = torch.cat([i.reshape(i.shape[0], -1) for i in teacher.indices], dim=1)
         return v_ns, logits, targets
 
-    def forward(self, voxels: torch.Tensor, lang: torch.Tensor, proprio: torch.Tensor, cached: bool = False):
+    def forward(self, voxels: torch.Tensor, lang: torch.Tensor, proprio: torch.Tensor, cached: bool = False,
+                target_index: torch.Tensor | None = None):
         v = self.encoder(voxels)
         if self.cfg.predictor == "var":
             v_ns, logits, targets = self.next_scale_refine(v, voxels, lang, cached=cached)
@@ -292,7 +303,7 @@ class NSactorNet(nn.Module):
         else:
             logits = targets = None
             action_field = v
-        q_trans, q_rot, q_open, q_collide = self.heads(action_field, lang, proprio)
+        q_trans, q_rot, q_open, q_collide = self.heads(action_field, lang, proprio, target_index)
         outs = (q_trans, q_rot, q_open, q_collide, v)
         return outs + ((logits, targets) if logits is not None else ())
 
@@ -391,6 +402,13 @@ def translation_index(position_B3: torch.Tensor, bounds, grid_size: int) -> torc
     return (idx[:, 0] * grid_size + idx[:, 1]) * grid_size + idx[:, 2]
 
 
+def soft_cross_entropy(logits_BN: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Cross-entropy against class indices ``[B]`` or a target distribution ``[B, N]``."""
+    if target.ndim == 1:
+        return F.cross_entropy(logits_BN, target)
+    return -(target * F.log_softmax(logits_BN.float(), dim=-1)).sum(-1).mean()
+
+
 class NSactorLoss(LossModule):
     """Behaviour cloning (eq. (6)) + weighted reconstruction (eq. (3), (7)) + auxiliary VAR token loss.
 
@@ -454,14 +472,20 @@ class NSactorLoss(LossModule):
         open_label = tensordict.get(k.gripper_open).reshape(-1).long()
         collide_label = tensordict.get(k.ignore_collisions).reshape(-1).long()
         td = self.actor.prepare(tensordict.copy())
-        td = self.actor.module[1](td)
+        module = self.actor.module[1]
+        # teacher forcing of the local rotation features: read them at the label's voxel (pool="max_local")
+        target = trans_label if self.cfg.heads_pool == "max_local" else None
+        outs = module.module(td.get(A.VOXELS), td.get(A.LANG_EMBEDDING), td.get(K.PROPRIO), target_index=target)
+        for key, value in zip(module.out_keys, outs, strict=True):
+            td.set(key, value)
         B = td.batch_size[0]
         q_trans = td.get(A.Q_TRANS).reshape(B, -1)
         q_rot = td.get(A.Q_ROT)
         q_open, q_collide = td.get(A.Q_OPEN), td.get(A.Q_COLLIDE)
         losses = {
-            A.LOSS_TRANS: F.cross_entropy(q_trans, trans_label),
-            A.LOSS_ROT: F.cross_entropy(q_rot.reshape(-1, q_rot.shape[-1]), rot_label.reshape(-1)) * 3,
+            A.LOSS_TRANS: soft_cross_entropy(q_trans, self._trans_target(trans_label)),
+            A.LOSS_ROT: soft_cross_entropy(q_rot.reshape(-1, q_rot.shape[-1]),
+                                           self._rot_target(rot_label.reshape(-1), q_rot.shape[-1])) * 3,
             A.LOSS_OPEN: F.cross_entropy(q_open, open_label),
             A.LOSS_COLLIDE: F.cross_entropy(q_collide, collide_label),
         }
@@ -475,14 +499,44 @@ class NSactorLoss(LossModule):
         else:
             losses[A.LOSS_TOKEN] = torch.zeros((), device=q_trans.device)
         with torch.no_grad():
+            pred = q_trans.argmax(-1)
+            pidx = torch.stack([pred // (D * D), (pred // D) % D, pred % D], -1)
+            lidx = torch.stack([trans_label // (D * D), (trans_label // D) % D, trans_label % D], -1)
+            rot_err = (q_rot.argmax(-1) - rot_label).abs()
+            rot_err = torch.minimum(rot_err, q_rot.shape[-1] - rot_err)
             diag = {
-                "acc_trans": (q_trans.argmax(-1) == trans_label).float().mean(),
+                "acc_trans": (pred == trans_label).float().mean(),
+                "acc_trans_1": ((pidx - lidx).abs().amax(-1) <= 1).float().mean(),  # within one voxel
+                "acc_rot_1": (rot_err <= 1).all(-1).float().mean(),  # every axis within one bin (5 deg)
                 "acc_rot": (q_rot.argmax(-1) == rot_label).all(-1).float().mean(),
                 "acc_open": (q_open.argmax(-1) == open_label).float().mean(),
                 "acc_collide": (q_collide.argmax(-1) == collide_label).float().mean(),
             }
             diag |= {f"recon_{n}": v for n, v in parts.items()}
         return TensorDict({**losses, **diag}, batch_size=[])
+
+    def _trans_target(self, label_B: torch.Tensor) -> torch.Tensor:
+        """One-hot (sigma 0) or Gaussian-smoothed distribution over the D^3 voxels around the label voxel."""
+        D, sigma = self.cfg.grid_size, self.cfg.trans_label_sigma
+        if sigma <= 0:
+            return label_B
+        idx = torch.stack([label_B // (D * D), (label_B // D) % D, label_B % D], -1).float()  # [B, 3]
+        grid = torch.arange(D, device=label_B.device, dtype=torch.float32)
+        g = [torch.exp(-0.5 * ((grid[None] - idx[:, i, None]) / sigma) ** 2) for i in range(3)]  # [B, D] each
+        t = g[0][:, :, None, None] * g[1][:, None, :, None] * g[2][:, None, None, :]
+        t = t.reshape(len(label_B), -1)
+        return t / t.sum(-1, keepdim=True)
+
+    def _rot_target(self, label_N: torch.Tensor, bins: int) -> torch.Tensor:
+        """One-hot (sigma 0) or a wrapped Gaussian over the circular rotation bins."""
+        sigma = self.cfg.rot_label_sigma
+        if sigma <= 0:
+            return label_N
+        grid = torch.arange(bins, device=label_N.device, dtype=torch.float32)
+        d = (grid[None] - label_N[:, None].float()).abs()
+        d = torch.minimum(d, bins - d)
+        t = torch.exp(-0.5 * (d / sigma) ** 2)
+        return t / t.sum(-1, keepdim=True)
 
     @staticmethod
     def total(losses: TensorDictBase) -> torch.Tensor:

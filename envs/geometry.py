@@ -13,6 +13,8 @@ All functions broadcast over leading dimensions and accept numpy arrays (torch t
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -87,7 +89,11 @@ def euler_xyz_deg_to_quat(euler_deg) -> np.ndarray:
 
 def quat_to_euler_xyz_deg(q_wxyz) -> np.ndarray:
     q = normalize_quaternion(q_wxyz)
-    return Rotation.from_quat(wxyz_to_xyzw(q).reshape(-1, 4)).as_euler("xyz", degrees=True).reshape(*q.shape[:-1], 3)
+    with warnings.catch_warnings():
+        # At +-90 deg pitch scipy sets the third angle to zero, a valid (PerAct-identical) choice; not worth a warning.
+        warnings.filterwarnings("ignore", message="Gimbal lock detected")
+        e = Rotation.from_quat(wxyz_to_xyzw(q).reshape(-1, 4)).as_euler("xyz", degrees=True)
+    return e.reshape(*q.shape[:-1], 3)
 
 
 def quat_to_discrete_euler(q_wxyz, resolution: int = ROTATION_RESOLUTION_DEG) -> np.ndarray:

@@ -40,7 +40,13 @@ class QHeadsConfig:
         num_rotation_bins: bins per Euler axis (PerAct 72 = 5 degrees).
         trans_hidden: hidden width of the translation head (1x1x1 conv, then a 3x3x3 conv to 1).
         hidden: width of the FiLM MLP and of the rotation/gripper/collision MLP.
-        pool: ``"max_attn"`` (global max + Q_trans-softmax pooling) or ``"max"`` (global max only).
+        pool: ``"max_attn"`` (global max + Q_trans-softmax pooling), ``"max"`` (global max only) or
+            ``"max_local"`` (global max + the features around the target voxel; see :meth:`QHeads.forward`).
+        fusion_depth: transformer layers of the language-volume fusion block (0: none). The block patchifies the
+            conditioned volume (``fusion_patch``^3 voxels per token), runs self-attention over the patch tokens plus
+            a language and a proprio token (the role PerAct's/GNFactor's Perceiver plays before their Q-heads),
+            and adds the result back at full resolution (zero-initialized, so it starts as the identity).
+        fusion_width, fusion_patch, fusion_heads: width, patch side and heads of that block.
     """
 
     in_channels: int = 128
@@ -51,16 +57,59 @@ class QHeadsConfig:
     trans_hidden: int = 64
     hidden: int = 256
     pool: str = "max_attn"
+    fusion_depth: int = 0
+    fusion_width: int = 64
+    fusion_patch: int = 4
+    fusion_heads: int = 4
 
     def __post_init__(self):
         for name in ("in_channels", "grid_size", "lang_dim", "num_rotation_bins", "trans_hidden", "hidden"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be a positive int, got {value!r}")
+        if self.fusion_depth and self.grid_size % self.fusion_patch:
+            raise ValueError(f"grid_size {self.grid_size} must be divisible by fusion_patch {self.fusion_patch}")
         if not isinstance(self.proprio_dim, int) or self.proprio_dim < 0:
             raise ValueError(f"proprio_dim must be an int >= 0, got {self.proprio_dim!r}")
-        if self.pool not in ("max", "max_attn"):
-            raise ValueError(f"pool must be 'max' or 'max_attn', got {self.pool!r}")
+        if self.pool not in ("max", "max_attn", "max_local"):
+            raise ValueError(f"pool must be 'max', 'max_attn' or 'max_local', got {self.pool!r}")
+
+
+class VolumeLanguageFusion(nn.Module):
+    """Self-attention over volume patch tokens, a language token and a proprio token; residual at full resolution.
+
+    ``[B, C, D, D, D] -> [B, C, D, D, D]``: patchify (a ``p^3``-stride conv, PerAct's 5^3 patches), add learned
+    positions, run ``depth`` pre-norm transformer layers together with the conditioning tokens, then unpatchify
+    with a linear layer (pixel-shuffle) whose weights start at zero.
+    """
+
+    def __init__(self, cfg: QHeadsConfig):
+        super().__init__()
+        c, w, p, d = cfg.in_channels, cfg.fusion_width, cfg.fusion_patch, cfg.grid_size
+        self.p, self.n_side = p, d // p
+        self.patchify = nn.Conv3d(c, w, p, stride=p)
+        self.pos = nn.Parameter(torch.zeros(1, self.n_side**3, w))
+        nn.init.trunc_normal_(self.pos, std=0.02)
+        self.lang = nn.Linear(cfg.lang_dim, w)
+        self.proprio = nn.Linear(max(cfg.proprio_dim, 1), w)
+        layer = nn.TransformerEncoderLayer(w, cfg.fusion_heads, 4 * w, dropout=0.0, activation="gelu",
+                                           batch_first=True, norm_first=True)
+        self.blocks = nn.TransformerEncoder(layer, cfg.fusion_depth, enable_nested_tensor=False)
+        self.norm = nn.LayerNorm(w)
+        self.unpatchify = nn.Linear(w, c * p**3)
+        nn.init.zeros_(self.unpatchify.weight)
+        nn.init.zeros_(self.unpatchify.bias)
+
+    def forward(self, x_BCDHW: torch.Tensor, lang_BL: torch.Tensor, proprio_BP: torch.Tensor) -> torch.Tensor:
+        B, C = x_BCDHW.shape[:2]
+        n, p = self.n_side, self.p
+        tok = self.patchify(x_BCDHW).flatten(2).transpose(1, 2) + self.pos  # [B, n^3, w]
+        cond = [self.lang(lang_BL)[:, None], self.proprio(proprio_BP if proprio_BP.shape[-1] else
+                                                          proprio_BP.new_zeros(B, 1))[:, None]]
+        h = self.blocks(torch.cat(cond + [tok], dim=1))[:, 2:]
+        up = self.unpatchify(self.norm(h))  # [B, n^3, C p^3]
+        up = up.view(B, n, n, n, C, p, p, p).permute(0, 4, 1, 5, 2, 6, 3, 7).reshape(B, C, n * p, n * p, n * p)
+        return x_BCDHW + up
 
 
 class QHeads(nn.Module):
@@ -89,13 +138,14 @@ class QHeads(nn.Module):
         # 2. translation: 1x1x1 channel mix, then a 3x3x3 conv to one Q per voxel (PerAct's trans_decoder
         #    is a 3x3x3 conv to 1 channel). Mixing first keeps the 3x3x3 conv at 1 output channel: at
         #    C=128, D=100 that is ~10 GMAC instead of ~221 GMAC for a 3x3x3 conv 128 -> 64 (measured).
+        self.fusion = VolumeLanguageFusion(cfg) if cfg.fusion_depth else None
         self.trans = nn.Sequential(
             nn.Conv3d(c, cfg.trans_hidden, 1),
             nn.LeakyReLU(0.02),  # PerAct's LRELU_SLOPE
             nn.Conv3d(cfg.trans_hidden, 1, 3, padding=1),
         )
         # 3. rotation / gripper / collision from pooled features + language + proprio
-        n_pool = 2 if cfg.pool == "max_attn" else 1
+        n_pool = 1 if cfg.pool == "max" else 2
         self.lang_proj = nn.Linear(cfg.lang_dim, h)
         self.mlp = nn.Sequential(
             nn.Linear(n_pool * c + h + cfg.proprio_dim, h),
@@ -106,8 +156,12 @@ class QHeads(nn.Module):
         )
 
     def forward(
-        self, field_BCDHW: torch.Tensor, lang_BL: torch.Tensor, proprio_BP: torch.Tensor
+        self, field_BCDHW: torch.Tensor, lang_BL: torch.Tensor, proprio_BP: torch.Tensor,
+        target_index_B: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``target_index_B`` (flat voxel index, ``pool="max_local"`` only): where to read the local features;
+        the label's voxel in training (teacher forcing, as C2F-ARM / RVT-2 read rotation at the ground-truth
+        location), the argmax of ``q_trans`` when omitted (inference)."""
         cfg = self.cfg
         c, d = cfg.in_channels, cfg.grid_size
         if field_BCDHW.ndim != 5 or field_BCDHW.shape[1:] != (c, d, d, d):
@@ -123,6 +177,8 @@ class QHeads(nn.Module):
         gamma_BC, beta_BC = self.film(torch.cat([lang_BL, proprio_BP], dim=-1)).chunk(2, dim=-1)
         # x = field * (1 + gamma) + beta in one pass (the volume is large; these ops are memory bound)
         x = torch.addcmul(beta_BC.view(B, c, 1, 1, 1), field_BCDHW, 1.0 + gamma_BC.view(B, c, 1, 1, 1))
+        if self.fusion is not None:
+            x = self.fusion(x, lang_BL, proprio_BP).contiguous(memory_format=torch.channels_last_3d)
 
         q_trans_BDDD = self.trans(x).squeeze(1)
 
@@ -133,6 +189,14 @@ class QHeads(nn.Module):
             # reshape the translation distribution (that is the translation CE's job).
             attn_B1N = torch.softmax(q_trans_BDDD.detach().reshape(B, 1, -1), dim=-1)
             pooled.append(torch.bmm(attn_B1N, x_BNC).squeeze(1))
+        elif cfg.pool == "max_local":
+            # Features averaged over the 3x3x3 neighbourhood of the target voxel: the gripper orientation, opening
+            # and path mode depend on what is *there* (a handle, an object's edge), not on a global summary.
+            if target_index_B is None:
+                target_index_B = q_trans_BDDD.detach().reshape(B, -1).argmax(-1)
+            local = torch.nn.functional.avg_pool3d(x, 3, stride=1, padding=1, count_include_pad=False)
+            local_BNC = local.movedim(1, -1).reshape(B, -1, c)
+            pooled.append(local_BNC[torch.arange(B, device=x.device), target_index_B.long()])
         out = self.mlp(torch.cat([*pooled, self.lang_proj(lang_BL), proprio_BP], dim=-1))
         r = cfg.num_rotation_bins
         q_rot_B3R = out[:, : 3 * r].reshape(B, 3, r)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import functools
 import json
+import math
 import time
 from pathlib import Path
 
@@ -60,6 +61,17 @@ def make_model(cfg: DictConfig, dataset, out: Path):
     tokenizer, tok_info = make_tokenizer(cfg.tokenizer, model_cfg, dataset, out, int(cfg.seed), progress=cfg.progress)
     actor, loss = build_agent(model_cfg, dataset.semantic_labels, tokenizer)
     return model_cfg, actor, loss, tok_info
+
+
+def learning_rate(train_cfg: DictConfig, step: int) -> float:
+    """Linear warm-up, then constant or cosine decay to zero (a function of the step, so resuming needs no state)."""
+    base, warm, total = float(train_cfg.lr), int(train_cfg.warmup_steps), int(train_cfg.steps)
+    scale = min(1.0, (step + 1) / warm) if warm > 0 else 1.0
+    if train_cfg.lr_schedule == "cosine":
+        scale *= 0.5 * (1.0 + math.cos(math.pi * min(step, total) / max(total, 1)))
+    elif train_cfg.lr_schedule != "constant":
+        raise ValueError(f"train.lr_schedule must be 'constant' or 'cosine', got {train_cfg.lr_schedule!r}")
+    return base * scale
 
 
 def make_optimizer(train_cfg: DictConfig, loss):
@@ -121,6 +133,8 @@ def main(cfg: DictConfig) -> None:
     t_train = time.perf_counter()
     bar = tqdm(total=int(cfg.train.steps), initial=step, desc="train", disable=not cfg.progress)
     while step < int(cfg.train.steps):
+        for group in optimizer.param_groups:
+            group["lr"] = learning_rate(cfg.train, step)
         batch = attach_language(dataset.sample(), table)
         losses = loss(batch)
         total = NSactorLoss.total(losses)
@@ -154,10 +168,14 @@ def main(cfg: DictConfig) -> None:
     checkpoint(final)
 
     t_eval = time.perf_counter()
-    res = evaluate(final, cfg, tasks, int(cfg.eval.episodes_per_task), out, str(cfg.rerun))
+    if int(cfg.eval.episodes_per_task) > 0:
+        res = evaluate(final, cfg, tasks, int(cfg.eval.episodes_per_task), out, str(cfg.rerun))
+    else:  # training only (e.g. tests); eval.json records that nothing was evaluated
+        res = {"tasks": {}, "mean_success": float("nan"), "episodes_per_second": 0.0, "episodes": [],
+               "failed_by_error": [], "checkpoint": str(final)}
     res["seed"] = int(cfg.eval.seed)
     gen = None
-    gen_tasks = eval_only_tasks() if cfg.eval.generalization else []
+    gen_tasks = eval_only_tasks() if cfg.eval.generalization and int(cfg.eval.episodes_per_task) > 0 else []
     if gen_tasks and int(cfg.eval.generalization_episodes) > 0:
         gen = evaluate(final, cfg, gen_tasks, int(cfg.eval.generalization_episodes), out, str(cfg.rerun))
         res["generalization"] = {t: r for t, r in gen["tasks"].items()}

@@ -34,8 +34,10 @@ model:                        # -> nsactor.agents.nsactor.NSactorConfig.preset
 train:                        # -> the training loop
   steps: 2000
   batch_size: 8
-  lr: 5.0e-4                  # PerAct / GNFactor LAMB
-  weight_decay: 1.0e-6
+  lr: 2.0e-3                  # LAMB; PerAct/GNFactor use 5e-4 for 100k-600k steps, a CPU budget needs a larger step
+  lr_schedule: cosine         # constant (PerAct) | cosine
+  warmup_steps: 100
+  weight_decay: 1.0e-6        # PerAct / GNFactor
   task_uniform: true
   se3_augmentation: true
   use_augmentation_frames: true

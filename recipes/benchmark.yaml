@@ -9,6 +9,10 @@ sim:
   accuracy_goals: 200
   image_size: 128
   nerf_views: 19
+model:
+  batch_size: 4
+  repeats: 5
+  paper_forward: true  # one no-grad paper-preset forward at batch 1 on the CPU (tens of seconds, several GB)
 
 hydra:
   run:

@@ -1,0 +1,139 @@
+"""Model measurements for ``recipes/benchmark.py suite=model`` (never enforced by timed unit tests).
+
+- parameter counts of the ``paper`` and ``cpu`` presets (all, and trainable: the tokenizer is frozen);
+- the ``cpu`` preset's training step at batch 4 (loss forward + backward + LAMB step), and its inference at
+  batch 1 with and without the transformer's KV cache;
+- achieved GFLOP/s of the training step (FLOPs counted by ``torch.utils.flop_counter``) against a matmul peak
+  measured in the same run;
+- the ``paper`` preset: one no-grad forward at batch 1 on the CPU (time and resident-memory increase).
+
+The batch is built from a real rendered observation of a registered task (front RGB-D 128x128 and 19
+neural-field views), replicated, so voxel occupancy and ray hits are realistic.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+import psutil
+import torch
+from nsactor.envs import keys as K
+from nsactor.envs import make_env
+from nsactor.envs.dataset import EPISODE_ID, INSTRUCTION_ID, IS_KEYFRAME, NERF_VALID, ROT_BINS
+from nsactor.envs.geometry import quat_to_discrete_euler
+from nsactor.modules.teachers import SemanticLabelTeacher
+from tensordict import TensorDict
+from torch.utils.flop_counter import FlopCounterMode
+
+from . import keys as A
+from .nsactor import NSactorConfig, NSactorLoss, count_parameters, make_actor, make_loss, make_optimizer
+from .training import language_encoder
+
+
+def observation_batch(batch_size: int, task: str = "phone_on_base", image_size: int = 128, nerf_views: int = 19,
+                      nerf_image_size: int = 64, seed: int = 0) -> tuple[TensorDict, list[str]]:
+    """A training batch made of one rendered observation and its expert action, replicated."""
+    env = make_env(task, cameras=("front",), image_size=image_size, nerf_views=nerf_views,
+                   nerf_image_size=nerf_image_size)
+    env.reset_scene(seed)
+    obs = env._observe(reward=None, done=False, success=False)
+    kf = env.expert_plan[0]
+    labels = env.semantic_labels
+    env.close()
+    row = TensorDict({
+        K.CAMERAS: {"front": obs[K.CAMERAS, "front"].exclude(K.POINTS)},
+        K.PROPRIO: obs[K.PROPRIO], K.EE_POSE: obs[K.EE_POSE], K.TASK_ID: obs[K.TASK_ID],
+        INSTRUCTION_ID: torch.zeros(1, dtype=torch.int64), EPISODE_ID: torch.zeros(1, dtype=torch.int64),
+        IS_KEYFRAME: torch.ones(1, dtype=torch.bool), NERF_VALID: torch.tensor([nerf_views > 0]),
+        K.ACTION: {K.POSITION: torch.tensor(kf.position, dtype=torch.float32),
+                   K.QUATERNION: torch.tensor(kf.quaternion, dtype=torch.float32),
+                   ROT_BINS: torch.from_numpy(quat_to_discrete_euler(kf.quaternion)),
+                   K.GRIPPER_OPEN: torch.tensor([kf.gripper_open]),
+                   K.IGNORE_COLLISIONS: torch.tensor([kf.ignore_collisions])},
+    }, batch_size=[])
+    if nerf_views:
+        row[K.NERF] = obs[K.NERF]
+    batch = torch.stack([row] * batch_size).clone()
+    batch[A.LANG_EMBEDDING] = language_encoder().encode([obs[K.INSTRUCTION]] * batch_size)
+    return batch, labels
+
+
+def matmul_peak_gflops(n: int = 2048, repeats: int = 10) -> float:
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    a @ b
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        a @ b
+    return 2 * n**3 * repeats / (time.perf_counter() - t0) / 1e9
+
+
+def _median_ms(fn, repeats: int, warmup: int = 2) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(1000 * (time.perf_counter() - t0))
+    return float(np.median(times))
+
+
+def model_suite(cfg, seed: int = 0) -> dict:
+    torch.manual_seed(seed)
+    out: dict = {"params": {}, "params_trainable": {}}
+    enc = language_encoder()
+    batch, labels = observation_batch(int(cfg.batch_size), seed=seed)
+    teacher = SemanticLabelTeacher(labels, enc)
+
+    # cpu preset: training step and inference
+    cpu = NSactorConfig.cpu()
+    actor = make_actor(cpu, enc)
+    loss = make_loss(actor, teacher)
+    opt = make_optimizer(loss)
+    out["params"]["cpu"] = count_parameters(loss)
+    out["params_trainable"]["cpu"] = count_parameters(loss, trainable_only=True)
+
+    def train_step():
+        losses = loss(batch)
+        opt.zero_grad()
+        NSactorLoss.total(losses).backward()
+        opt.step()
+
+    out["train_step_ms"] = _median_ms(train_step, int(cfg.repeats))
+    with FlopCounterMode(display=False) as counter:
+        train_step()
+    flops = counter.get_total_flops()
+    out["train_step_gflop"] = flops / 1e9
+    out["gflops_achieved"] = flops / 1e9 / (out["train_step_ms"] / 1000)
+    out["gflops_peak"] = matmul_peak_gflops()
+    out["efficiency"] = out["gflops_achieved"] / out["gflops_peak"]
+
+    actor.eval()
+    one = batch[:1].clone()
+    with torch.no_grad():
+        actor.cached_inference = True
+        out["infer_ms_kv"] = _median_ms(lambda: actor(one.clone()), int(cfg.repeats))
+        actor.cached_inference = False
+        out["infer_ms_nokv"] = _median_ms(lambda: actor(one.clone()), int(cfg.repeats))
+    out["batch_size"] = int(cfg.batch_size)
+
+    # paper preset: build, count, one no-grad forward at batch 1
+    proc = psutil.Process(os.getpid())
+    rss0 = proc.memory_info().rss
+    paper = NSactorConfig.paper()
+    pactor = make_actor(paper, enc).eval()
+    ploss = make_loss(pactor, teacher)
+    out["params"]["paper"] = count_parameters(ploss)
+    out["params_trainable"]["paper"] = count_parameters(ploss, trainable_only=True)
+    out["params_paper_parts"] = {name: count_parameters(m) for name, m in pactor.net.named_children()} | {
+        "feature_field": count_parameters(ploss.field)}
+    if cfg.paper_forward:
+        pbatch, _ = observation_batch(1, seed=seed)
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            pactor(pbatch)
+        out["paper_forward_s"] = time.perf_counter() - t0
+        out["paper_forward_rss_gb"] = (proc.memory_info().rss - rss0) / 2**30
+    return out

@@ -1,0 +1,132 @@
+"""Recipe smoke tests with tiny overrides: the full pipeline, resume after a kill, checkpoint integrity, rerun."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from nsactor.agents.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from nsactor.agents.reporting import read_csv_logger
+from nsactor.agents.rerun_viz import rrd_entities
+
+ROOT = Path(__file__).resolve().parents[2]
+TASKS = "tasks=[phone_on_base,slide_block_to_color_target]"
+SMALL = ["demos_per_task=2", "data.image_size=64", "data.nerf_views=3", "data.nerf_image_size=16",
+         "data.augment_every=0", "tokenizer.pretrain_steps=5", "tokenizer.batch_size=8", "progress=false",
+         "train.batch_size=4", "train.warmup_steps=2"]
+
+
+def _run(args, timeout=600, env=None):
+    proc = subprocess.run([sys.executable, "recipes/bc_multitask.py", *args], cwd=ROOT, capture_output=True,
+                          text=True, timeout=timeout, env=env)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+    return proc
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("data") / "demos"
+
+
+def test_smoke_full_pipeline_with_reports_and_rerun(tmp_path, data_dir):
+    out = tmp_path / "run"
+    proc = _run([TASKS, *SMALL, f"data.dir={data_dir}", f"out={out}", "train.steps=4", "train.log_every=2",
+                 "train.checkpoint_every=2", "train.eval_every=0", "eval.episodes_per_task=1", "eval.workers=2",
+                 "eval.generalization_episodes=1", "rerun=save"])
+    ev = json.loads((out / "eval.json").read_text())
+    assert {"checkpoint", "seed", "tasks", "mean_success", "episodes_per_second"} <= set(ev)
+    for t in ("phone_on_base", "slide_block_to_color_target"):
+        r = ev["tasks"][t]
+        assert set(r) == {"success_rate", "episodes", "mean_keyframes"} and r["episodes"] == 1
+    assert ev["episodes_per_second"] > 0 and 0 <= ev["mean_success"] <= 1
+    assert len(ev["generalization"]) == 4  # Table III variants
+    md = (out / "results.md").read_text()
+    assert "Table I" in md and "Table II" in md and "Table III" in md and "2 demos per task" in md
+    for png in ("success_per_task.png", "training_losses.png", "training_accuracy.png"):
+        assert (out / png).stat().st_size > 1000
+    assert (out / "checkpoints" / "final.pt").exists() and (out / "checkpoints" / "last.pt").exists()
+    assert "Table I" in proc.stdout  # the success table is printed
+    rrds = sorted((out / "rerun").glob("*.rrd"))
+    assert len(rrds) == 2 + 4
+    entities = rrd_entities(rrds[0])
+    for e in ("/world/cameras/front/rgb", "/world/cameras/front/depth", "/world/points/front", "/world/voxels",
+              "/world/q_trans_top", "/world/gripper/predicted", "/world/gripper/expert", "/instruction", "/outcome"):
+        assert e in entities, (e, sorted(entities))
+
+
+def test_killed_training_resumes_where_it_stopped(tmp_path, data_dir):
+    out = tmp_path / "run"
+    args = [TASKS, *SMALL, f"data.dir={data_dir}", f"out={out}", "train.steps=60", "train.log_every=1",
+            "train.checkpoint_every=10", "train.eval_every=0", "eval.episodes_per_task=0", "train.lr=0.005"]
+    proc = subprocess.Popen([sys.executable, "recipes/bc_multitask.py", *args], cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    last = out / "checkpoints" / "last.pt"
+    loss_csv = out / "logs"
+    deadline = time.time() + 420
+    killed_at = None
+    try:
+        while time.time() < deadline and proc.poll() is None:
+            if last.exists():
+                try:
+                    step = int(load_checkpoint(last)["step"])
+                except CheckpointError:  # being replaced right now
+                    step = 0
+                logged = max((s for s, _ in read_csv_logger(loss_csv).get("train/loss", [])), default=0)
+                # kill between two checkpoints, after the killed run logged a few steps past the last one
+                if step >= 20 and step + 2 <= logged and logged % 10 <= 7:
+                    proc.send_signal(signal.SIGKILL)
+                    killed_at = logged
+                    break
+            time.sleep(0.1)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert killed_at is not None, f"run ended before it could be killed: {proc.stderr.read().decode()[-2000:]}"
+    saved = load_checkpoint(last)
+    s = int(saved["step"])
+    assert 20 <= s < killed_at < 60
+    before = dict(read_csv_logger(loss_csv)["train/loss"])
+    assert s + 1 in before  # the killed run's own loss one step after its last checkpoint
+    _run([*args, "resume=true"])
+    final = load_checkpoint(out / "checkpoints" / "final.pt")
+    assert final["step"] == 60
+    series = read_csv_logger(loss_csv)["train/loss"]
+    steps = [k for k, _ in series]
+    assert max(steps) == 60 and set(range(s + 1, 61)) <= set(steps)
+    again = [v for k, v in series if k == s + 1]
+    assert len(again) == 2, again  # once from the killed run, once from the resumed run
+    # model, optimizer, RNG and sampler state all came back: the resumed run repeats the killed run's step exactly
+    assert again[0] == pytest.approx(again[1], rel=1e-4), (again, s)
+    assert again[1] < 0.95 * before[1], (before[1], again)  # and it starts from trained weights, not from scratch
+
+
+def test_corrupted_checkpoint_gives_a_clear_error(tmp_path):
+    good = tmp_path / "good.pt"
+    save_checkpoint(good, {"step": 3, "weights": torch.ones(2)})
+    assert load_checkpoint(good)["step"] == 3
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(good.read_bytes()[: len(good.read_bytes()) // 2])
+    with pytest.raises(CheckpointError, match="truncated.pt"):
+        load_checkpoint(truncated)
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_bytes(os.urandom(256))
+    with pytest.raises(CheckpointError, match="garbage.pt"):
+        load_checkpoint(garbage)
+
+
+class _Evil:
+    def __reduce__(self):
+        return (os.system, ("echo pwned",))
+
+
+def test_loading_never_unpickles_arbitrary_objects(tmp_path):
+    path = tmp_path / "evil.pt"
+    torch.save({"format_version": 1, "payload": _Evil()}, path)
+    with pytest.raises(CheckpointError, match="evil.pt"):
+        load_checkpoint(path)
