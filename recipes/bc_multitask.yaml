@@ -32,7 +32,7 @@ model:                        # -> nsactor.agents.nsactor.NSactorConfig.preset
   predictor: var              # var (NSactor) | none (ablation)
 
 train:                        # -> the training loop
-  steps: 2000
+  steps: 2500
   batch_size: 8
   lr: 2.0e-3                  # LAMB; PerAct/GNFactor use 5e-4 for 100k-600k steps, a CPU budget needs a larger step
   lr_schedule: cosine         # constant (PerAct) | cosine
@@ -43,7 +43,7 @@ train:                        # -> the training loop
   use_augmentation_frames: true
   checkpoint_every: 250
   log_every: 25
-  eval_every: 1000            # intermediate evaluations (Table II best checkpoint); 0 = final only
+  eval_every: 1250            # intermediate evaluations (Table II best checkpoint); 0 = final only
   eval_episodes: 5            # episodes per task of the intermediate evaluations
 
 eval:                         # -> nsactor.envs.evaluation.evaluate_policy
