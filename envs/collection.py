@@ -1,4 +1,4 @@
-"""Parallel demo collection: the scripted expert runs as a TorchRL policy inside a ``ParallelEnv``.
+"""Parallel demo collection: the scripted expert runs as a TorchRL policy over a TorchRL ``AsyncEnvPool``.
 
 Each worker is a :class:`~nsactor.envs.multitask.MultiTaskEnv` (every task, built lazily), so workers are spawned
 once for the whole collection. Episode ``i`` of task ``t`` uses ``episode_seeds(seed, t, ...)[i]``; a run into an
@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict
-from torchrl.envs import ParallelEnv, SerialEnv
+from torchrl.envs import AsyncEnvPool
 from torchrl.envs.utils import step_mdp
 from tqdm import tqdm
 
@@ -143,7 +143,10 @@ def collect_demos(cfg: CollectionConfig) -> dict:
 
     t_ready = t0
     make = functools.partial(MultiTaskEnv, list(cfg.tasks), **env_kwargs)
-    env = SerialEnv(1, make) if cfg.workers == 1 else ParallelEnv(cfg.workers, make)
+    # Each worker runs its own episodes at its own pace (an AsyncEnvPool, not a lock-stepped ParallelEnv): keyframe
+    # and reset times differ by task and a lock-step batch waits for its slowest member (measured: 2 lock-stepped
+    # workers gave 1.16x one worker). One worker is a subprocess too, so W=1 and W=2 do the same work per demo.
+    env = AsyncEnvPool([make] * cfg.workers, backend="multiprocessing", stack="lazy", exchange="queue")
     policy = ExpertPolicy()
     W = cfg.workers
     try:
@@ -154,34 +157,62 @@ def collect_demos(cfg: CollectionConfig) -> dict:
                     return t, i, s
             return None
 
+        def send_reset(w):
+            t, _, s = assigned[w]
+            env.async_reset_send(TensorDict({K.TASK_ID: torch.tensor([[task_id(t)]]),
+                                             K.EPISODE_SEED: torch.tensor([[s]])}, batch_size=[1]), env_index=[w])
+
+        def send_step(w, obs):
+            env.async_step_send(policy(obs).unsqueeze(0), env_index=[w])
+
+        def received(kind):
+            recv = env.async_reset_recv if kind == "reset" else env.async_step_recv
+            try:
+                batch = recv(min_get=1, timeout=0)
+            except TimeoutError:
+                return []
+            idx = batch.get("env_index")
+            idx = idx.tolist() if hasattr(idx, "tolist") else list(idx)
+            return [(int(w), batch[j]) for j, w in enumerate(idx)]
+
         assigned = [next_job() for _ in range(W)]
-        first_ids = [[task_id(a[0]) if a else task_id(cfg.tasks[0])] for a in assigned]
-        reset = TensorDict({K.TASK_ID: torch.tensor(first_ids),
-                            K.EPISODE_SEED: torch.tensor([[a[2] if a else 0] for a in assigned])}, batch_size=[W])
-        td = env.reset(reset)
-        t_ready = time.perf_counter()  # throughput is measured once the workers are up
-        # Strings stay out of the loop's tensordicts (restacking NonTensorStacks breaks indexing); keep them aside.
-        instructions = list(td.get(K.INSTRUCTION).tolist())
-        td = td.exclude(K.INSTRUCTION, K.TASK)
+        pending = {}  # worker -> "reset" | "step"
+        for w in range(W):
+            if assigned[w] is not None:
+                send_reset(w)
+                pending[w] = "reset"
+        instructions = [""] * W
         rows: list[list[TensorDict]] = [[] for _ in range(W)]
-        while any(a is not None for a in assigned):
-            td = policy(td)
-            out = env.step(td)
-            out = out.exclude(K.INSTRUCTION, K.TASK, ("next", K.INSTRUCTION), ("next", K.TASK))
-            nxt = out["next"]
-            to_reset = torch.zeros(W, dtype=torch.bool)
-            new_task = torch.zeros(W, dtype=torch.int64)
-            new_seed = torch.zeros(W, dtype=torch.int64)
-            for w in range(W):
-                if assigned[w] is None:
+        ready = False
+        while pending:
+            events = [(w, td, "reset") for w, td in received("reset")] if "reset" in pending.values() else []
+            if "step" in pending.values():
+                events += [(w, td, "step") for w, td in received("step")]
+            if not events:
+                time.sleep(0.002)
+                continue
+            for w, td, kind in events:
+                del pending[w]
+                if kind == "reset":
+                    if not ready:
+                        t_ready, ready = time.perf_counter(), True  # throughput counts once a worker is up
+                    # strings stay out of the stored rows (the memmap storage keeps only the first string)
+                    instructions[w] = str(td.get_non_tensor(K.INSTRUCTION))
+                    obs = td.exclude(K.INSTRUCTION, K.TASK, "env_index")
+                    send_step(w, obs)
+                    pending[w] = "step"
                     continue
-                out_w = out[w]
-                rows[w] += _rows_for_step(out_w, out_w[K.ACTION], nxt[w], spec)
-                finished = bool(nxt[w][K.DONE]) or not bool(nxt[w][K.EXPERT, K.EXPERT_VALID])
+                out_w = td.exclude(K.INSTRUCTION, K.TASK, ("next", K.INSTRUCTION), ("next", K.TASK), "env_index",
+                                   ("next", "env_index"))
+                nxt = out_w["next"]
+                rows[w] += _rows_for_step(out_w, out_w[K.ACTION], nxt, spec)
+                finished = bool(nxt[K.DONE]) or not bool(nxt[K.EXPERT, K.EXPERT_VALID])
                 if not finished:
+                    send_step(w, step_mdp(out_w))
+                    pending[w] = "step"
                     continue
                 t, i, s = assigned[w]
-                if bool(nxt[w][K.SUCCESS]) and remaining[t] > 0:
+                if bool(nxt[K.SUCCESS]) and remaining[t] > 0:
                     writer.add_demo(torch.stack(rows[w]), t, i, s, int(out_w[K.VARIATION]), instructions[w],
                                     semantic_labels(t))
                     remaining[t] -= 1
@@ -189,27 +220,15 @@ def collect_demos(cfg: CollectionConfig) -> dict:
                     stats["rows"] += len(rows[w])
                     bars[t].update(1)
                     overall.update(1)
-                elif not bool(nxt[w][K.SUCCESS]):
+                elif not bool(nxt[K.SUCCESS]):
                     failed.setdefault(t, set()).add(i)
                     writer.meta.collection["failed"] = {k: sorted(v) for k, v in failed.items()}
                     stats["failed_demos"] += 1
                 rows[w] = []
                 assigned[w] = next_job()
                 if assigned[w] is not None:
-                    to_reset[w] = True
-                    new_task[w] = task_id(assigned[w][0])
-                    new_seed[w] = assigned[w][2]
-            td = step_mdp(out).exclude(K.INSTRUCTION, K.TASK)
-            if bool(to_reset.any()):
-                r = TensorDict({"_reset": to_reset.unsqueeze(-1), K.TASK_ID: new_task.unsqueeze(-1),
-                                K.EPISODE_SEED: new_seed.unsqueeze(-1)}, batch_size=[W])
-                fresh = env.reset(r)
-                fresh_instr = fresh.get(K.INSTRUCTION).tolist()
-                fresh = fresh.exclude(K.INSTRUCTION, K.TASK)
-                td = torch.stack([fresh[w] if to_reset[w] else td[w] for w in range(W)])
-                for w in range(W):
-                    if to_reset[w]:
-                        instructions[w] = fresh_instr[w]
+                    send_reset(w)
+                    pending[w] = "reset"
         if any(n > 0 for n in remaining.values()):
             raise RuntimeError(f"could not collect every demo; still missing {remaining} (the expert failed on "
                                f"more than {cfg.max_attempts_per_demo}x the requested seeds)")
