@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from dm_control import mjcf
 from tensordict import NonTensorData, TensorDict, TensorDictBase
-from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
+from torchrl.data import Bounded, BoundedContinuous, Categorical, Composite, NonTensor, Unbounded
 from torchrl.envs import EnvBase
 
 from . import keys as K
@@ -36,6 +36,25 @@ _ROBOT_COLLISION_BODIES = ("link5", "link6", "link7", "hand", "left_finger", "ri
 _SCALAR_JOINTS = (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE))
 # PerAct proprio: gripper_open, two finger positions, time.
 PROPRIO_DIM = 4
+
+
+class _KeepSubclass(type(BoundedContinuous)):
+    # torchrl's Bounded metaclass resets every instance's class to BoundedContinuous; keep ours
+    def __call__(cls, *args, **kwargs):
+        instance = super().__call__(*args, **kwargs)
+        instance.__class__ = cls
+        return instance
+
+
+class UnitQuaternion(BoundedContinuous, metaclass=_KeepSubclass):
+    """A ``[-1, 1]^4`` spec whose random samples are unit quaternions, so ``rand_action`` of any wrapper
+    (``ParallelEnv``, ``check_env_specs``) gives valid keyframes; a raw uniform sample would be rejected as
+    malformed."""
+
+    def rand(self, shape=None) -> torch.Tensor:
+        shape = torch.Size(shape or ())
+        q = torch.randn((*shape, *self.shape), dtype=self.dtype, device=self.device)
+        return q / q.norm(dim=-1, keepdim=True)
 
 
 def _float(x) -> torch.Tensor:
@@ -253,19 +272,10 @@ class PandaKeyframeEnv(EnvBase):
         b = torch.tensor(SCENE_BOUNDS, dtype=torch.float32)
         return {
             K.POSITION: Bounded(b[:3], b[3:], shape=(3,), dtype=torch.float32),
-            K.QUATERNION: Bounded(-1.0, 1.0, shape=(4,), dtype=torch.float32),
+            K.QUATERNION: UnitQuaternion(-1.0, 1.0, shape=(4,), dtype=torch.float32),
             K.GRIPPER_OPEN: Categorical(2, shape=(1,), dtype=torch.int64),
             K.IGNORE_COLLISIONS: Categorical(2, shape=(1,), dtype=torch.int64),
         }
-
-    def rand_action(self, tensordict: TensorDictBase | None = None) -> TensorDictBase:
-        """Random keyframes with a unit quaternion (a raw uniform quaternion would be rejected as malformed)."""
-        td = self.full_action_spec.rand()
-        q = torch.randn(4)
-        td[K.ACTION, K.QUATERNION] = q / q.norm()
-        if tensordict is None:
-            return td
-        return tensordict.update(td)
 
     # --- reset / step -----------------------------------------------------------------------
     def _set_seed(self, seed: int | None) -> None:

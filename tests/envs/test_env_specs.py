@@ -40,3 +40,15 @@ def test_parallel_env_expert_rollout(task):
         assert not torch.equal(rollout[0, 0][K.EPISODE_SEED], rollout[1, 0][K.EPISODE_SEED])
     finally:
         env.close()
+
+
+@pytest.mark.parametrize("task", ["slide_block_to_color_target", "phone_on_base"])
+def test_parallel_env_specs_and_random_rollout(task):
+    env = ParallelEnv(2, functools.partial(make_env, task, nerf_views=0, image_size=64, cameras=("front",)))
+    try:
+        check_env_specs(env, seed=0)
+        rollout = env.rollout(3, break_when_any_done=False)  # random keyframe actions from the action spec
+        assert rollout.batch_size == torch.Size([2, 3])
+        assert rollout["next", K.REWARD].shape == (2, 3, 1)
+    finally:
+        env.close()
