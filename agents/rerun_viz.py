@@ -129,3 +129,11 @@ def show_recordings(folder: str | Path, mode: str = "spawn") -> None:
     args = [exe, *files] if mode == "spawn" else [exe, "--web-viewer", *files]
     print("opening:", " ".join(args[:3]), "..." if len(args) > 3 else "")
     subprocess.Popen(args)
+
+
+def rerun_mode(value) -> str:
+    """The ``rerun=`` option as one of off | save | spawn | serve (YAML reads a bare ``off`` as False)."""
+    mode = "off" if value in (None, False, "", "false", "False", "none", "None") else str(value)
+    if mode not in ("off", "save", "spawn", "serve"):
+        raise ValueError(f"rerun must be one of off, save, spawn, serve; got {value!r}")
+    return mode

@@ -24,7 +24,7 @@ from nsactor.agents.checkpoint import load_checkpoint, set_rng_state
 from nsactor.agents.nsactor import NSactorConfig, NSactorLoss, attach_language, count_parameters, lang_table
 from nsactor.agents.nsactor import make_optimizer as make_lamb
 from nsactor.agents.reporting import bar_chart, read_csv_logger, results_markdown, training_curves
-from nsactor.agents.rerun_viz import RerunEpisodeLogger, show_recordings
+from nsactor.agents.rerun_viz import RerunEpisodeLogger, rerun_mode, show_recordings
 from nsactor.agents.training import (
     build_agent,
     dataset_for_training,
@@ -169,7 +169,7 @@ def main(cfg: DictConfig) -> None:
 
     t_eval = time.perf_counter()
     if int(cfg.eval.episodes_per_task) > 0:
-        res = evaluate(final, cfg, tasks, int(cfg.eval.episodes_per_task), out, str(cfg.rerun))
+        res = evaluate(final, cfg, tasks, int(cfg.eval.episodes_per_task), out, rerun_mode(cfg.rerun))
     else:  # training only (e.g. tests); eval.json records that nothing was evaluated
         res = {"tasks": {}, "mean_success": float("nan"), "episodes_per_second": 0.0, "episodes": [],
                "failed_by_error": [], "checkpoint": str(final)}
@@ -177,7 +177,7 @@ def main(cfg: DictConfig) -> None:
     gen = None
     gen_tasks = eval_only_tasks() if cfg.eval.generalization and int(cfg.eval.episodes_per_task) > 0 else []
     if gen_tasks and int(cfg.eval.generalization_episodes) > 0:
-        gen = evaluate(final, cfg, gen_tasks, int(cfg.eval.generalization_episodes), out, str(cfg.rerun))
+        gen = evaluate(final, cfg, gen_tasks, int(cfg.eval.generalization_episodes), out, rerun_mode(cfg.rerun))
         res["generalization"] = {t: r for t, r in gen["tasks"].items()}
     timings["eval_s"] = time.perf_counter() - t_eval
     timings["total_s"] = time.perf_counter() - t_start
@@ -206,8 +206,8 @@ def main(cfg: DictConfig) -> None:
         training_curves(series, out / "training_accuracy.png",
                         [k for k in series if k.startswith("train/acc") or k.startswith("eval/")],
                         title="training accuracy and evaluation success")
-    if cfg.rerun in ("spawn", "serve"):
-        show_recordings(out / "rerun", mode=str(cfg.rerun))
+    if rerun_mode(cfg.rerun) in ("spawn", "serve"):
+        show_recordings(out / "rerun", mode=rerun_mode(cfg.rerun))
     print(json.dumps({"mean_success": res["mean_success"], "tasks": {t: r["success_rate"] for t, r in
                                                                      res["tasks"].items()}}, indent=1))
     print(results_markdown([run]).split("## Table II")[0])

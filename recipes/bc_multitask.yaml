@@ -58,7 +58,7 @@ logger:
   backend: csv                # csv | tensorboard | wandb | '' (none)
   project: nsactor
 
-rerun: off                    # off | save (out/rerun/*.rrd per evaluated episode) | spawn | serve
+rerun: "off"                  # off | save (out/rerun/*.rrd per evaluated episode) | spawn | serve
 
 hydra:
   run:

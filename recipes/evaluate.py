@@ -14,7 +14,7 @@ import functools
 from pathlib import Path
 
 import hydra
-from nsactor.agents.rerun_viz import RerunEpisodeLogger, show_recordings
+from nsactor.agents.rerun_viz import RerunEpisodeLogger, rerun_mode, show_recordings
 from nsactor.agents.training import load_policy
 from nsactor.envs import resolve_tasks
 from nsactor.envs.evaluation import EvalConfig, evaluate_policy
@@ -27,7 +27,7 @@ from omegaconf import DictConfig
 def main(cfg: DictConfig) -> None:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    hook = RerunEpisodeLogger(out / "rerun") if cfg.rerun != "off" else None
+    hook = RerunEpisodeLogger(out / "rerun") if rerun_mode(cfg.rerun) != "off" else None
     if cfg.checkpoint == "expert":
         factory = ExpertPolicy
     else:
@@ -49,8 +49,8 @@ def main(cfg: DictConfig) -> None:
               f"{r['mean_keyframes']:.1f} keyframes)")
     print(f"mean success {100 * res['mean_success']:.1f}%, {res['episodes_per_second']:.3f} episodes/s "
           f"with {cfg.workers} workers; {len(res['failed_by_error'])} episodes lost to errors")
-    if cfg.rerun in ("spawn", "serve"):
-        show_recordings(out / "rerun", mode=str(cfg.rerun))
+    if rerun_mode(cfg.rerun) in ("spawn", "serve"):
+        show_recordings(out / "rerun", mode=rerun_mode(cfg.rerun))
 
 
 if __name__ == "__main__":

@@ -10,7 +10,7 @@ episode_timeout: 600  # s; a worker stuck longer on one episode is restarted and
 cameras: [front]
 image_size: 128
 oracle: []            # diagnostic: action fields taken from the expert, e.g. [quaternion,gripper_open]
-rerun: off            # off | save | spawn | serve
+rerun: "off"          # off | save | spawn | serve
 progress: true
 
 hydra:
