@@ -9,6 +9,8 @@ discarded, as RLBench does, and the next index is tried.
 from __future__ import annotations
 
 import functools
+import signal
+import sys
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -97,6 +99,22 @@ def _rows_for_step(obs: TensorDict, action: TensorDict, nxt: TensorDict, spec: D
     return rows
 
 
+def _die_with_parent() -> None:
+    """Linux: the kernel kills this worker when the collecting process dies (even by SIGKILL), so a killed
+    collection leaves no orphaned env workers behind."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        PR_SET_PDEATHSIG = 1
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+
+
+def _worker_env(tasks: list[str], env_kwargs: dict) -> MultiTaskEnv:
+    """Env factory run inside each pool worker."""
+    _die_with_parent()
+    return MultiTaskEnv(tasks, **env_kwargs)
+
+
 def collect_demos(cfg: CollectionConfig) -> dict:
     """Collect (or complete) ``demos_per_task`` expert demos per task into ``cfg.out``; returns the run stats."""
     if cfg.demos_per_task < 0 or cfg.workers < 1:
@@ -142,7 +160,7 @@ def collect_demos(cfg: CollectionConfig) -> dict:
     overall = tqdm(total=total, desc="demos", disable=not cfg.progress, position=0)
 
     t_ready = t0
-    make = functools.partial(MultiTaskEnv, list(cfg.tasks), **env_kwargs)
+    make = functools.partial(_worker_env, list(cfg.tasks), env_kwargs)
     # Each worker runs its own episodes at its own pace (an AsyncEnvPool, not a lock-stepped ParallelEnv): keyframe
     # and reset times differ by task and a lock-step batch waits for its slowest member (measured: 2 lock-stepped
     # workers gave 1.16x one worker). One worker is a subprocess too, so W=1 and W=2 do the same work per demo.

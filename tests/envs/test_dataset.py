@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import psutil
 import pytest
 import torch
 from nsactor.envs import keys as K
@@ -107,11 +108,15 @@ def test_killed_collection_resumes_to_exactly_the_requested_demos(tmp_path):
             if proc.poll() is not None:
                 pytest.fail(f"collection ended before it could be killed: {proc.stderr.read().decode()[-2000:]}")
             time.sleep(0.05)
+        workers = psutil.Process(proc.pid).children(recursive=True)
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
     finally:
         if proc.poll() is None:
             proc.kill()
+    # the env workers die with the killed collector instead of lingering as orphans
+    _, alive = psutil.wait_procs(workers, timeout=15)
+    assert not alive, [p.cmdline()[-1][:80] for p in alive]
     first = read_metadata(out)
     assert 0 < len(first.episodes) < 6
     done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
