@@ -16,11 +16,11 @@ from __future__ import annotations
 import os
 import time
 
-import numpy as np
 import psutil
 import torch
 from nsactor.envs import keys as K
 from nsactor.envs import make_env
+from nsactor.envs.benchmarks import time_call
 from nsactor.envs.dataset import EPISODE_ID, INSTRUCTION_ID, IS_KEYFRAME, NERF_VALID, ROT_BINS
 from nsactor.envs.geometry import quat_to_discrete_euler
 from nsactor.modules.teachers import SemanticLabelTeacher
@@ -69,17 +69,6 @@ def matmul_peak_gflops(n: int = 2048, repeats: int = 10) -> float:
     return 2 * n**3 * repeats / (time.perf_counter() - t0) / 1e9
 
 
-def _median_ms(fn, repeats: int, warmup: int = 2) -> float:
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(1000 * (time.perf_counter() - t0))
-    return float(np.median(times))
-
-
 def model_suite(cfg, seed: int = 0) -> dict:
     torch.manual_seed(seed)
     out: dict = {"params": {}, "params_trainable": {}}
@@ -101,7 +90,7 @@ def model_suite(cfg, seed: int = 0) -> dict:
         NSactorLoss.total(losses).backward()
         opt.step()
 
-    out["train_step_ms"] = _median_ms(train_step, int(cfg.repeats))
+    out["train_step_ms"] = time_call(train_step, int(cfg.repeats))
     with FlopCounterMode(display=False) as counter:
         train_step()
     flops = counter.get_total_flops()
@@ -114,9 +103,9 @@ def model_suite(cfg, seed: int = 0) -> dict:
     one = batch[:1].clone()
     with torch.no_grad():
         actor.cached_inference = True
-        out["infer_ms_kv"] = _median_ms(lambda: actor(one.clone()), int(cfg.repeats))
+        out["infer_ms_kv"] = time_call(lambda: actor(one.clone()), int(cfg.repeats))
         actor.cached_inference = False
-        out["infer_ms_nokv"] = _median_ms(lambda: actor(one.clone()), int(cfg.repeats))
+        out["infer_ms_nokv"] = time_call(lambda: actor(one.clone()), int(cfg.repeats))
     out["batch_size"] = int(cfg.batch_size)
 
     # paper preset: build, count, one no-grad forward at batch 1

@@ -21,7 +21,7 @@ import numpy as np
 from dm_control import mjcf
 
 from .geometry import quat_multiply
-from .props import _rgba
+from .props import add_parts
 
 MOVING_BODY = "link"
 
@@ -48,14 +48,7 @@ def _articulated(name: str, joint_type: str, axis: Sequence[float], parts: Seque
     body = root.worldbody.add("body", name=MOVING_BODY)
     body.add("joint", name=joint, type=joint_type, axis=axis, range=dynamics.range, limited=True,
              frictionloss=dynamics.frictionloss, damping=dynamics.damping, armature=dynamics.armature)
-    label = semantic or name
-    for i, part in enumerate(parts):
-        attrs = dict(part)
-        attrs.setdefault("name", f"{label}_{i}")
-        attrs.setdefault("condim", 4)
-        if "rgba" in attrs:
-            attrs["rgba"] = _rgba(attrs["rgba"])
-        body.add("geom", **attrs)
+    add_parts(body, parts, semantic or name)
     return root
 
 

@@ -40,20 +40,24 @@ def cylinder(name: str, radius: float, half_height: float, rgba: Color = (0.2, 0
     return root
 
 
-def compound(name: str, parts: Sequence[dict], semantic: str | None = None) -> mjcf.RootElement:
-    """A rigid body made of several primitive geoms; each part is a dict of geom attributes.
-
-    Geom names default to ``<semantic or name>_<i>`` so every part maps to the same semantic label.
-    """
-    root = mjcf.RootElement(model=name)
-    label = semantic or name
+def add_parts(body, parts: Sequence[dict], label: str) -> None:
+    """Add primitive geoms (dicts of geom attributes) to an MJCF body; names default to ``<label>_<i>``."""
     for i, part in enumerate(parts):
         attrs = dict(part)
         attrs.setdefault("name", f"{label}_{i}")
         attrs.setdefault("condim", 4)
         if "rgba" in attrs:
             attrs["rgba"] = _rgba(attrs["rgba"])
-        root.worldbody.add("geom", **attrs)
+        body.add("geom", **attrs)
+
+
+def compound(name: str, parts: Sequence[dict], semantic: str | None = None) -> mjcf.RootElement:
+    """A rigid body made of several primitive geoms; each part is a dict of geom attributes.
+
+    Geom names default to ``<semantic or name>_<i>`` so every part maps to the same semantic label.
+    """
+    root = mjcf.RootElement(model=name)
+    add_parts(root.worldbody, parts, semantic or name)
     return root
 
 
