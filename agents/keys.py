@@ -5,11 +5,16 @@ Shapes omit the batch dim ``B``; ``D`` is the voxel grid size of the preset.
 """
 
 # --- model inputs prepared from observations ----------------------------------------------
-VOXELS = "voxels"                  # float32 [10, D, D, D], PerAct voxel features (mean xyz, rgb, occupancy, index)
+VOXELS = "voxels"                  # float32 [10, D, D, D], coarse voxel features (mean xyz, rgb, occupancy, index)
 LANG_EMBEDDING = "lang_embedding"  # float32 [L], sentence embedding of the instruction (teacher-dependent L)
+POINT_CLOUD = "point_cloud"        # float32 [N, 3], world points of the policy cameras (N = sum of H*W)
+POINT_COLORS = "point_colors"      # float32 [N, 3], their colours in [0, 1]
+TARGET_POSITION = "target_position"  # float32 [3], training only: the label position as teacher-forcing input
 
 # --- model outputs -----------------------------------------------------------------------
-Q_TRANS = "q_trans"                # float32 [D, D, D], translation Q over the voxel grid
+Q_TRANS = "q_trans"                # float32 [D, D, D], translation Q over the (coarse) voxel grid
+Q_TRANS_FINE = "q_trans_fine"      # float32 [d, d, d], translation Q over the fine cube (coarse-to-fine cascade)
+FINE_BOX = "fine_box"              # float32 [6], the fine cube (min xyz, max xyz), metres
 Q_ROT = "q_rot"                    # float32 [3, 72], per-Euler-axis rotation Q
 Q_OPEN = "q_open"                  # float32 [2], gripper open Q
 Q_COLLIDE = "q_collide"            # float32 [2], ignore-collisions Q

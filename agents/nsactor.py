@@ -1,31 +1,38 @@
 """NSactor as a TorchRL actor and loss.
 
-Data flow (paper Fig. 2; shapes per preset, ``D`` voxels per side, ``C`` feature channels):
+Data flow (paper Fig. 2; ``D`` voxels per side, ``C`` feature channels; the ``cpu`` preset adds a fine level):
 
-1. :class:`PrepareInputs` — policy cameras (RGB-D, intrinsics, extrinsics) -> world points -> PerAct voxel
-   grid ``voxels [B, 10, D, D, D]``; instruction string -> sentence embedding ``lang_embedding [B, L]``
-   (cached per string); proprio passes through.
-2. :class:`NSactorNet` — ``v = UNet3D(voxels)`` ``[B, C, D, D, D]``. With ``predictor="var"``: the condenser
-   maps ``v`` to ``map [B, 3, M, M]`` (a bird's-eye projection of the voxel colours plus a learned residual),
-   the frozen multi-scale VQVAE encodes it to token maps ``r_1..r_K`` (the targets of the auxiliary VAR loss)
-   and the teacher-forcing input, the next-scale transformer (language token = start token and AdaLN
-   condition) predicts the logits of every scale, their softmax gives *soft* code embeddings accumulated into
-   ``f_hat`` by the quantizer, the VQVAE decoder maps ``f_hat`` back to a map and the expander lifts it to
-   ``v_ns [B, C, D, D, D]``; the neural action field is ``v + v_ns``. With ``predictor="none"`` (the
-   GNFactor-like ablation) the field is ``v``. Q-heads give ``q_trans [B, D, D, D]``, ``q_rot [B, 3, 72]``,
-   ``q_open [B, 2]``, ``q_collide [B, 2]``.
-3. :class:`GreedyAction` — argmax of each Q back to a keyframe action (voxel centre, PerAct bins -> quaternion).
+1. :class:`PrepareInputs` — policy cameras (RGB-D, intrinsics, extrinsics) -> world point cloud ``point_cloud
+   [B, N, 3]`` and ``point_colors [B, N, 3]``; instruction string -> sentence embedding ``lang_embedding [B, L]``
+   (cached per string) unless the input already carries it.
+2. :class:`NSactorNet` — a condition ``cond = MLP(lang, proprio)`` FiLM-conditions every level of the encoders.
+   Coarse level: the point cloud voxelized in the scene bounds, ``v = UNet3D(voxels, cond)`` ``[B, C, D, D, D]``.
+   With ``predictor="var"`` the condenser maps ``v`` to ``map [B, 3, M, M]`` (a bird's-eye projection of the voxel
+   colours plus a learned residual), the frozen multi-scale VQVAE encodes it to token maps ``r_1..r_K`` (the
+   targets of the auxiliary VAR loss) and the teacher-forcing input, the next-scale transformer (language token =
+   start token and AdaLN condition) predicts the logits of every scale, their softmax gives *soft* code embeddings
+   accumulated into ``f_hat`` by the quantizer, the VQVAE decoder maps ``f_hat`` back to a map and the expander
+   lifts it to ``v_ns``; the neural action field is ``v + v_ns``. With ``predictor="none"`` (the GNFactor-like
+   ablation) it is ``v``. ``q_trans [B, D, D, D]`` comes from it.
+   Fine level (``fine.grid_size > 0``, C2F-ARM's coarse-to-fine cascade): a cube of half-size ``fine.half_size``
+   around the chosen coarse voxel (the label's coarse voxel, jittered, in training; the argmax at inference) is
+   re-voxelized at ``fine.grid_size^3`` and encoded by a second FiLM-conditioned UNet (its condition also carries
+   the coarse field's global features), giving ``q_trans_fine [B, d, d, d]`` and ``fine_box [B, 6]``.
+   Rotation / gripper / collision Q (``q_rot [B, 3, 72]``, ``q_open [B, 2]``, ``q_collide [B, 2]``) are read from
+   the last level's features at its chosen voxel plus pooled features of every level.
+3. :class:`GreedyAction` — argmax of each Q back to a keyframe action (voxel centre of the last level, PerAct bins
+   -> quaternion).
 
 Why soft tokens: the paper decodes "the discrete token map at the final scale"; a hard argmax has no gradient,
 so the behaviour-cloning loss would never reach the transformer. We decode the expected embedding
 ``softmax(logits / tau) @ codebook`` of every scale instead (``tau = token_temperature``); the VAR
 cross-entropy on the observation's own tokens (``loss_token``) keeps the logits a calibrated token predictor.
 Because every scale's input comes from the observation (teacher forcing with the observation's tokens at train
-*and* test time, the KV-cached path at inference), the observation drives the prediction: changing it changes
-``v_ns``. See ``docs/design.md``.
+*and* test time, the KV-cached path at inference), the observation drives the prediction. See ``docs/design.md``.
 
-:class:`NSactorLoss` (TorchRL ``LossModule``) returns ``loss_trans``, ``loss_rot``, ``loss_open``,
-``loss_collide`` (paper eq. (6), cross-entropies), ``loss_recon`` (eq. (3) times ``lambda_recon``, GNFactor
+:class:`NSactorLoss` (TorchRL ``LossModule``) runs the actor's own Q-network (with the label position as the
+teacher-forcing input) and returns ``loss_trans`` (cross-entropy of every translation level), ``loss_rot``,
+``loss_open``, ``loss_collide`` (paper eq. (6)), ``loss_recon`` (eq. (3) times ``lambda_recon``, GNFactor
 rendering of RGB and teacher features on rays from the extra views) and ``loss_token`` (auxiliary VAR CE).
 """
 
@@ -37,71 +44,105 @@ from dataclasses import asdict, dataclass, field, replace
 import torch
 import torch.nn.functional as F
 from nsactor.envs import keys as K
-from nsactor.envs.dataset import INSTRUCTION_ID, NERF_VALID, ROT_BINS
-from nsactor.envs.geometry import NUM_ROTATION_BINS, ROTATION_RESOLUTION_DEG, SCENE_BOUNDS, discrete_euler_to_quat
+from nsactor.envs.dataset import NERF_VALID, ROT_BINS
+from nsactor.envs.geometry import discrete_euler_to_quat
 from nsactor.modules.condenser import CondenserConfig, DimensionCondenser, DimensionExpander, birds_eye_view
+from nsactor.modules.conventions import NUM_ROTATION_BINS, ROTATION_RESOLUTION_DEG, SCENE_BOUNDS
 from nsactor.modules.feature_field import FeatureField, FeatureFieldConfig, gather_pixels, sample_rays
 from nsactor.modules.next_scale_transformer import NextScaleTransformer, NextScaleTransformerConfig
-from nsactor.modules.q_heads import QHeads, QHeadsConfig
+from nsactor.modules.q_heads import QHeads, QHeadsConfig, flat_to_index, index_to_flat
 from nsactor.modules.unet3d import UNet3D, UNet3DConfig
 from nsactor.modules.voxelizer import Voxelizer, VoxelizerConfig
 from nsactor.modules.vqvae import MultiScaleVQVAE, VQVAEConfig
-from tensordict import TensorDict, TensorDictBase
+from tensordict import NonTensorData, NonTensorStack, TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torch import nn
 from torchrl.objectives import LossModule
 
 from . import keys as A
 
-VOLUME = "volume"  # [B, C, D, D, D] encoder output v (read by the reconstruction loss)
+VOLUME = "volume"  # [B, C, D, D, D] coarse encoder output v (read by the reconstruction loss)
 PREDICTORS = ("var", "none")
 LOSS_KEYS = (A.LOSS_TRANS, A.LOSS_ROT, A.LOSS_OPEN, A.LOSS_COLLIDE, A.LOSS_RECON, A.LOSS_TOKEN)
+# Version of the model's parameter layout and config schema inside checkpoints; bump when either changes.
+MODEL_SCHEMA_VERSION = 2
 
 
 # ======================================================================================
 # Config
 # ======================================================================================
 @dataclass
+class FineLevelConfig:
+    """The fine level of the coarse-to-fine translation cascade (C2F-ARM, ``voxel_sizes: [16, 16]``).
+
+    Args:
+        grid_size: voxels per side of the fine cube (0: no fine level, a single translation grid as in the paper).
+        half_size: half side of the fine cube, metres (C2F-ARM ``bounds_offset`` 0.15). It must hold the target when
+            the coarse choice is one voxel off, and enough of the scene around it to localize an approach pose in
+            free space (measured: with 0.08 m the fine level did not fit its training keyframes, see
+            ``docs/experiments.md``).
+        jitter: training only: the cube is centred on the label's coarse voxel plus a uniform offset of up to this
+            many metres per axis, so the fine level sees its target off-centre as it will when the coarse argmax is
+            off (teacher forcing alone would teach it that the target sits at the centre).
+        context: the fine level's FiLM condition also gets the coarse field's global max-pooled features.
+    """
+
+    grid_size: int = 0
+    half_size: float = 0.16
+    jitter: float = 0.04
+    context: bool = True
+
+    def __post_init__(self):
+        if not isinstance(self.grid_size, int) or self.grid_size < 0 or self.grid_size == 1:
+            raise ValueError(f"fine.grid_size must be 0 (off) or an int >= 2, got {self.grid_size!r}")
+        if self.grid_size and not self.half_size > 0:
+            raise ValueError(f"fine.half_size must be > 0 metres, got {self.half_size!r}")
+        if self.jitter < 0:
+            raise ValueError(f"fine.jitter must be >= 0 metres, got {self.jitter!r}")
+
+
+@dataclass
 class NSactorConfig:
     """Every size of the model in one place; the module configs are derived from it (a preset is just values).
 
     Args:
-        grid_size: voxels per side ``D`` (paper / PerAct 100).
-        feature_channels: channels ``C`` of the volume ``v`` (paper / GNFactor 128).
-        unet_channels: the UNet's per-level widths (GNFactor 8/16/32/64).
+        grid_size: voxels per side ``D`` of the coarse (or only) translation level (paper / PerAct 100).
+        feature_channels: channels ``C`` of the volumes (paper / GNFactor 128).
+        unet_channels: the UNets' per-level widths (GNFactor 8/16/32/64).
+        voxel_features: ``"peract"`` (xyz in metres, rgb [0, 1], occupancy, index) or ``"local"`` (position inside
+            the voxel, rgb [-1, 1], occupancy, index): see :mod:`nsactor.modules.voxelizer`.
+        cond_dim: size of the FiLM condition ``MLP(lang, proprio)`` fed to every encoder level (0: unconditioned
+            encoders; the heads still see language and proprio).
+        fine: the fine translation level (:class:`FineLevelConfig`; ``grid_size=0`` for a single level).
         map_size: side of the condensed 2D map ``M`` (paper 256).
         predictor: ``"var"`` (NSactor) or ``"none"`` (the GNFactor-like ablation, no condenser/VQVAE/transformer).
         vqvae: tokenizer config (its image size must equal ``map_size``).
         transformer: next-scale transformer config (vocabulary / latent channels / scales follow ``vqvae``).
+        heads: Q-head config; its ``in_channels``, ``grid_sizes`` and ``lang_dim`` follow this config.
         lang_dim: sentence-embedding size (MiniLM 384; CLIP 512/768).
         feat_dim: size of the 2D feature teacher's embedding regressed by the field.
-        heads_hidden, heads_trans_hidden, heads_pool: Q-head sizes (see :class:`QHeadsConfig`).
         field: feature-field settings other than the sizes above.
         token_temperature: softmax temperature of the soft token embeddings.
         lambda_token: weight of the auxiliary VAR cross-entropy.
-        trans_label_sigma, rot_label_sigma: standard deviation (voxels / bins) of Gaussian-smoothed targets
-            for the translation and rotation cross-entropies (RVT-style heatmap targets); 0 keeps PerAct's
-            one-hot targets. The smoothed targets tell the model how far off a wrong voxel is, which matters
-            when a CPU budget allows only thousands of steps.
-        cameras: policy cameras fused into the voxel grid (GNFactor/NSactor: front only).
+        trans_label_sigma, rot_label_sigma: standard deviation (voxels / bins) of Gaussian-smoothed targets for the
+            translation and rotation cross-entropies (RVT-style heatmap targets); 0 keeps PerAct's one-hot targets.
+        cameras: policy cameras fused into the point cloud (GNFactor/NSactor: front only).
         bounds: scene bounds (PerAct).
     """
 
     grid_size: int = 100
     feature_channels: int = 128
     unet_channels: tuple[int, int, int, int] = (8, 16, 32, 64)
+    voxel_features: str = "peract"
+    cond_dim: int = 128
+    fine: FineLevelConfig = field(default_factory=FineLevelConfig)
     map_size: int = 256
     predictor: str = "var"
     vqvae: VQVAEConfig = field(default_factory=VQVAEConfig)
     transformer: NextScaleTransformerConfig = field(default_factory=NextScaleTransformerConfig.paper)
+    heads: QHeadsConfig = field(default_factory=lambda: QHeadsConfig(hidden=256, trans_hidden=64, pool="max"))
     lang_dim: int = 384
     feat_dim: int = 384
-    heads_hidden: int = 256
-    heads_trans_hidden: int = 64
-    heads_pool: str = "max_attn"
-    fusion_depth: int = 0
-    fusion_width: int = 64
-    fusion_patch: int = 4
     condenser_hidden: int = 64
     condenser_reduced: int = 8
     field: FeatureFieldConfig = field(default_factory=FeatureFieldConfig.paper)
@@ -125,29 +166,47 @@ class NSactorConfig:
             raise ValueError(f"transformer.cond_dim ({t.cond_dim}) must equal lang_dim ({self.lang_dim})")
         if self.token_temperature <= 0:
             raise ValueError(f"token_temperature must be > 0, got {self.token_temperature}")
+        if not isinstance(self.cond_dim, int) or self.cond_dim < 0:
+            raise ValueError(f"cond_dim must be an int >= 0, got {self.cond_dim!r}")
         self.cameras = tuple(self.cameras)
         self.unet_channels = tuple(self.unet_channels)
+        self.bounds = tuple(self.bounds)
+        levels = (self.grid_size,) + ((self.fine.grid_size,) if self.fine.grid_size else ())
+        # the heads' sizes are the model's, whatever a config file says
+        self.heads = replace(self.heads, in_channels=self.feature_channels, grid_sizes=levels, lang_dim=self.lang_dim)
+        VoxelizerConfig(grid_size=self.grid_size, bounds=self.bounds, features=self.voxel_features)  # validates
+
+    @property
+    def levels(self) -> tuple[int, ...]:
+        """Voxels per side of every translation level, coarse first."""
+        return self.heads.grid_sizes
 
     # --- presets -------------------------------------------------------------------------
     @classmethod
     def paper(cls, **overrides) -> NSactorConfig:
         """Paper sizes: D = 100, C = 128, 256x256 map, VAR's tokenizer (ch 160, V 4096, Cvae 32, 10 scales),
-        transformer depth 8, GNFactor's renderer."""
+        transformer depth 8, GNFactor's renderer, one translation level, max-pooled heads."""
         base = cls(field=FeatureFieldConfig.paper(in_channels=128, d_feat=384))
         return replace(base, **overrides)
 
     @classmethod
     def cpu(cls, **overrides) -> NSactorConfig:
-        """Small enough for a 2-core CPU: D = 32 (3.1 cm voxels), C = 16, 32x32 map with a 4-scale tokenizer."""
-        vq = VQVAEConfig(vocab_size=256, z_channels=16, ch=16, ch_mult=(1, 2, 2), num_res_blocks=1,
-                         patch_nums=(1, 2, 4, 8), image_size=32, norm_groups=8, using_sa=False, using_mid_sa=True)
+        """Sized for a 2-core CPU (``docs/experiments.md`` measures every choice): a coarse-to-fine translation
+        cascade of two 16^3 levels (6.25 cm coarse voxels; a 0.32 m fine cube of 2 cm voxels around the coarse
+        choice), C = 16, FiLM-conditioned encoders, heads reading the fine features at the chosen voxel, and a
+        16x16 condensed map with a 4-scale tokenizer (85 tokens)."""
+        # the bird's-eye map has the coarse grid's 16x16 cells (a 32x32 map cost 34 ms more per step, measured)
+        vq = VQVAEConfig(vocab_size=256, z_channels=16, ch=16, ch_mult=(1, 2), num_res_blocks=1,
+                         patch_nums=(1, 2, 4, 8), image_size=16, norm_groups=8, using_sa=False, using_mid_sa=True)
         tr = NextScaleTransformerConfig(depth=2, width=64, num_heads=2, cond_dim=384, vocab_size=256, z_channels=16,
                                         patch_nums=(1, 2, 4, 8))
-        fld = FeatureFieldConfig.cpu(in_channels=16, d_feat=384, rays_per_step=64, n_coarse=16, n_importance=4,
+        # 32 rays per item: the rendering loss cost 50 ms per step with 64, 14 ms with 32 (measured)
+        fld = FeatureFieldConfig.cpu(in_channels=16, d_feat=384, rays_per_step=32, n_coarse=16, n_importance=4,
                                      n_depth_guided=4)
-        base = cls(grid_size=32, feature_channels=16, unet_channels=(8, 16, 32, 64), map_size=32, vqvae=vq,
-                   transformer=tr, heads_hidden=128, heads_trans_hidden=16, condenser_hidden=32, condenser_reduced=2,
-                   field=fld)
+        base = cls(grid_size=16, feature_channels=16, unet_channels=(8, 16, 32, 64), voxel_features="local",
+                   cond_dim=128, fine=FineLevelConfig(grid_size=16, half_size=0.16, jitter=0.04), map_size=16,
+                   vqvae=vq, transformer=tr, heads=QHeadsConfig(hidden=256, trans_hidden=16, pool="local"),
+                   condenser_hidden=32, condenser_reduced=2, field=fld)
         return replace(base, **overrides)
 
     @classmethod
@@ -157,29 +216,25 @@ class NSactorConfig:
         return getattr(cls, name)(**overrides)
 
     def to_dict(self) -> dict:
-        d = asdict(self)
-        d["vqvae"] = asdict(self.vqvae)
-        d["transformer"] = asdict(self.transformer)
-        d["field"] = asdict(self.field)
-        return d
+        return asdict(self)
 
     @classmethod
     def from_dict(cls, d: dict) -> NSactorConfig:
         d = dict(d)
-        d["vqvae"] = VQVAEConfig(**_tuples(d["vqvae"]))
-        d["transformer"] = NextScaleTransformerConfig(**_tuples(d["transformer"]))
-        d["field"] = FeatureFieldConfig(**_tuples(d["field"]))
+        nested = {"vqvae": VQVAEConfig, "transformer": NextScaleTransformerConfig, "field": FeatureFieldConfig,
+                  "heads": QHeadsConfig, "fine": FineLevelConfig}
+        for key, klass in nested.items():
+            if key in d:
+                d[key] = klass(**_tuples(d[key]))
         return cls(**_tuples(d))
 
     # --- derived module configs ----------------------------------------------------------
-    def unet_config(self) -> UNet3DConfig:
-        return UNet3DConfig(in_channels=10, channels=self.unet_channels, out_channels=self.feature_channels)
+    def voxelizer_config(self, level: int = 0) -> VoxelizerConfig:
+        return VoxelizerConfig(grid_size=self.levels[level], bounds=self.bounds, features=self.voxel_features)
 
-    def heads_config(self) -> QHeadsConfig:
-        return QHeadsConfig(in_channels=self.feature_channels, grid_size=self.grid_size, lang_dim=self.lang_dim,
-                            proprio_dim=4, num_rotation_bins=NUM_ROTATION_BINS, trans_hidden=self.heads_trans_hidden,
-                            hidden=self.heads_hidden, pool=self.heads_pool, fusion_depth=self.fusion_depth,
-                            fusion_width=self.fusion_width, fusion_patch=self.fusion_patch)
+    def unet_config(self, cond_dim: int | None = None) -> UNet3DConfig:
+        return UNet3DConfig(in_channels=10, channels=self.unet_channels, out_channels=self.feature_channels,
+                            cond_dim=self.cond_dim if cond_dim is None else cond_dim)
 
     def condenser_config(self) -> CondenserConfig:
         groups = 8 if self.condenser_hidden % 8 == 0 else 1
@@ -210,36 +265,59 @@ def depth_to_world_points(depth_BHW: torch.Tensor, K_B33: torch.Tensor, E_B44: t
     return cam @ E_B44[:, :3, :3].transpose(1, 2) + E_B44[:, None, :3, 3]
 
 
+def _texts(value) -> list[str]:
+    if isinstance(value, str):
+        return [value]
+    if isinstance(value, (NonTensorData, NonTensorStack)):
+        value = value.tolist()
+    return [value] if isinstance(value, str) else [str(v) for v in value]
+
+
 class PrepareInputs(TensorDictModuleBase):
-    """Observation -> ``voxels`` and ``lang_embedding`` (reads whichever of instruction/embedding is present)."""
+    """Observation -> ``point_cloud``, ``point_colors`` and ``lang_embedding``.
+
+    The language embedding is taken from the input when present (e.g. precomputed per dataset instruction),
+    otherwise computed from the ``instruction`` text with the language encoder (cached per string). A missing camera
+    field, or neither an instruction nor an embedding, raises a ``KeyError`` naming the key.
+    """
 
     def __init__(self, cfg: NSactorConfig, language_encoder=None):
         super().__init__()
         self.cfg = cfg
-        self.voxelizer = Voxelizer(VoxelizerConfig(grid_size=cfg.grid_size, bounds=tuple(cfg.bounds)))
         self.language_encoder = language_encoder
-        cam_keys = [(K.CAMERAS, c, f) for c in cfg.cameras for f in (K.RGB, K.DEPTH, K.INTRINSICS, K.EXTRINSICS)]
-        self.in_keys = cam_keys + [K.PROPRIO]
-        self.out_keys = [A.VOXELS, A.LANG_EMBEDDING]
+        self.camera_keys = [(K.CAMERAS, c, f) for c in cfg.cameras for f in (K.RGB, K.DEPTH, K.INTRINSICS,
+                                                                             K.EXTRINSICS)]
+        self.in_keys = self.camera_keys + [K.PROPRIO]
+        self.out_keys = [A.POINT_CLOUD, A.POINT_COLORS, A.LANG_EMBEDDING]
 
-    def voxelize(self, td: TensorDictBase) -> torch.Tensor:
+    def point_cloud(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """World points ``[B, N, 3]`` and colours in [0, 1] ``[B, N, 3]`` of the policy cameras."""
+        missing = [k for k in self.camera_keys if k not in td.keys(include_nested=True)]
+        if missing:
+            raise KeyError(f"NSactor needs the policy camera fields {missing} (cameras {list(self.cfg.cameras)}); "
+                           f"the input has {sorted(map(str, td.keys(include_nested=True, leaves_only=True)))[:20]}")
         pts, cols = [], []
         for c in self.cfg.cameras:
             cam = td[K.CAMERAS, c]
             pts.append(depth_to_world_points(cam[K.DEPTH], cam[K.INTRINSICS].float(), cam[K.EXTRINSICS].float()))
             cols.append(cam[K.RGB].reshape(cam[K.RGB].shape[0], -1, 3).float() / 255.0)
-        return self.voxelizer(torch.cat(pts, 1), torch.cat(cols, 1))
+        return torch.cat(pts, 1), torch.cat(cols, 1)
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
-        td.set(A.VOXELS, self.voxelize(td))
+        pts, cols = self.point_cloud(td)
+        td.set(A.POINT_CLOUD, pts)
+        td.set(A.POINT_COLORS, cols)
         if A.LANG_EMBEDDING not in td.keys():
+            if K.INSTRUCTION not in td.keys():
+                raise KeyError(f"NSactor needs the instruction text ({K.INSTRUCTION!r}) or its embedding "
+                               f"({A.LANG_EMBEDDING!r}) in the input; neither is present (demo batches from "
+                               f"load_demos carry {K.INSTRUCTION!r})")
             if self.language_encoder is None:
-                raise ValueError("no lang_embedding in the input and no language encoder to compute it")
-            text = td.get(K.INSTRUCTION)
-            texts = text.tolist() if hasattr(text, "tolist") else list(text)
-            texts = [texts] if isinstance(texts, str) else texts
-            emb = self.language_encoder.encode(texts).float()
-            td.set(A.LANG_EMBEDDING, emb.to(td.device) if td.device is not None else emb)
+                raise ValueError(f"no {A.LANG_EMBEDDING!r} in the input and no language encoder to compute it")
+            emb = self.language_encoder.encode(_texts(td.get(K.INSTRUCTION))).float()
+            td.set(A.LANG_EMBEDDING, emb.to(pts.device))
+        if K.PROPRIO not in td.keys():
+            raise KeyError(f"NSactor needs {K.PROPRIO!r} (PerAct's low-dim state) in the input")
         return td
 
 
@@ -247,13 +325,33 @@ class PrepareInputs(TensorDictModuleBase):
 # Network
 # ======================================================================================
 class NSactorNet(nn.Module):
-    """Tensor-in, tensor-out NSactor network (see the module docstring for the data flow)."""
+    """Tensor-in, tensor-out NSactor network (see the module docstring for the data flow).
+
+    ``forward(points, colors, lang, proprio, target_position=None)`` returns, in :meth:`output_keys` order, the coarse
+    ``q_trans``, (with a fine level) ``q_trans_fine`` and ``fine_box``, ``q_rot``, ``q_open``, ``q_collide``, the
+    coarse volume ``v``, the coarse ``voxels`` and (``predictor="var"``) the token logits and targets.
+    ``target_position`` (training only) is the label position: it places the fine cube and the local read-out of
+    the heads (teacher forcing); without it the argmax of each level decides.
+    """
 
     def __init__(self, cfg: NSactorConfig):
         super().__init__()
         self.cfg = cfg
+        self.use_kv_cache = True  # inference with the KV cache (scale by scale), equal to teacher forcing
+        if cfg.cond_dim:
+            self.cond = nn.Sequential(nn.Linear(cfg.lang_dim + 4, cfg.cond_dim), nn.SiLU(),
+                                      nn.Linear(cfg.cond_dim, cfg.cond_dim))
+        self.voxelizer = Voxelizer(cfg.voxelizer_config(0))
         self.encoder = UNet3D(cfg.unet_config())
-        self.heads = QHeads(cfg.heads_config())
+        if cfg.fine.grid_size:
+            self.fine_voxelizer = Voxelizer(cfg.voxelizer_config(1))
+            self.fine_encoder = UNet3D(cfg.unet_config())
+            if cfg.fine.context and cfg.cond_dim:
+                self.fine_context = nn.Linear(cfg.feature_channels, cfg.cond_dim)
+        self.heads = QHeads(cfg.heads)
+        b = torch.tensor(cfg.bounds, dtype=torch.float32)
+        self.register_buffer("_lo", b[:3], persistent=False)
+        self.register_buffer("_hi", b[3:], persistent=False)
         if cfg.predictor == "var":
             cc = cfg.condenser_config()
             self.condenser = DimensionCondenser(cc)
@@ -266,14 +364,24 @@ class NSactorNet(nn.Module):
             self.tokenizer.requires_grad_(False)  # frozen, as the paper freezes VAR's pretrained VQVAE
             self.transformer = NextScaleTransformer(cfg.transformer)
 
+    def output_keys(self) -> list:
+        keys = [A.Q_TRANS]
+        if self.cfg.fine.grid_size:
+            keys += [A.Q_TRANS_FINE, A.FINE_BOX]
+        keys += [A.Q_ROT, A.Q_OPEN, A.Q_COLLIDE, VOLUME, A.VOXELS]
+        if self.cfg.predictor == "var":
+            keys += [A.TOKEN_LOGITS, A.TOKEN_TARGETS]
+        return keys
+
     def train(self, mode: bool = True):
         super().train(mode)
         if self.cfg.predictor == "var":
             self.tokenizer.eval()  # frozen: GroupNorm/dropout in eval mode, no EMA updates
         return self
 
+    # --- the NSactor branch ----------------------------------------------------------------
     def condensed_map(self, v: torch.Tensor, voxels: torch.Tensor) -> torch.Tensor:
-        bev = birds_eye_view(voxels, self.cfg.map_size)
+        bev = birds_eye_view(voxels, self.cfg.map_size, features=self.cfg.voxel_features)
         return (bev + self.condenser(v)).clamp(-1.0, 1.0)
 
     def next_scale_refine(self, v, voxels, lang, cached: bool = False):
@@ -294,41 +402,89 @@ class NSactorNet(nn.Module):
         targets = torch.cat([i.reshape(i.shape[0], -1) for i in teacher.indices], dim=1)
         return v_ns, logits, targets
 
-    def forward(self, voxels: torch.Tensor, lang: torch.Tensor, proprio: torch.Tensor, cached: bool = False,
-                target_index: torch.Tensor | None = None):
-        v = self.encoder(voxels)
-        if self.cfg.predictor == "var":
-            v_ns, logits, targets = self.next_scale_refine(v, voxels, lang, cached=cached)
-            action_field = v + v_ns
+    # --- the cascade ------------------------------------------------------------------------
+    def fine_box(self, q_coarse_BDDD: torch.Tensor, target_B3: torch.Tensor | None) -> torch.Tensor:
+        """The fine cube ``[B, 6]`` (min xyz, max xyz): around the label's coarse voxel (+ jitter when training)
+        if a target is given, else around the coarse argmax."""
+        B, d = q_coarse_BDDD.shape[0], self.cfg.grid_size
+        size = (self._hi - self._lo) / d
+        if target_B3 is not None:
+            idx = torch.floor((target_B3.float() - self._lo) / size).long().clamp(0, d - 1)
         else:
-            logits = targets = None
-            action_field = v
-        q_trans, q_rot, q_open, q_collide = self.heads(action_field, lang, proprio, target_index)
-        outs = (q_trans, q_rot, q_open, q_collide, v)
-        return outs + ((logits, targets) if logits is not None else ())
+            idx = flat_to_index(q_coarse_BDDD.reshape(B, -1).argmax(-1), d)
+        centre = self._lo + (idx.float() + 0.5) * size
+        if target_B3 is not None and self.training and self.cfg.fine.jitter > 0:
+            centre = centre + (torch.rand(B, 3, device=centre.device) * 2.0 - 1.0) * self.cfg.fine.jitter
+        h = self.cfg.fine.half_size
+        return torch.cat([centre - h, centre + h], dim=-1)
+
+    @staticmethod
+    def voxel_of(position_B3: torch.Tensor, box_B6: torch.Tensor, d: int) -> torch.Tensor:
+        """Flat index ``[B]`` of the voxel of ``position`` in a ``d^3`` grid over each box (clipped into it)."""
+        lo, hi = box_B6[:, :3], box_B6[:, 3:]
+        idx = torch.floor((position_B3.float() - lo) / ((hi - lo) / d)).long().clamp(0, d - 1)
+        return index_to_flat(idx, d)
+
+    def forward(self, points: torch.Tensor, colors: torch.Tensor, lang: torch.Tensor, proprio: torch.Tensor,
+                target_position: torch.Tensor | None = None):
+        cfg = self.cfg
+        B = points.shape[0]
+        cond = self.cond(torch.cat([lang, proprio], dim=-1)) if cfg.cond_dim else None
+        voxels = self.voxelizer(points, colors)
+        v = self.encoder(voxels, cond)
+        logits = targets = None
+        field_ = v
+        if cfg.predictor == "var":
+            cached = self.use_kv_cache and not self.training
+            v_ns, logits, targets = self.next_scale_refine(v, voxels, lang, cached=cached)
+            field_ = v + v_ns
+        q_trans = self.heads.translation(0, field_)
+        fields = [field_]
+        scene_box = torch.cat([self._lo, self._hi]).expand(B, 6)
+        box, q_last, d_last = scene_box, q_trans, cfg.grid_size
+        q_fine = None
+        if cfg.fine.grid_size:
+            box = self.fine_box(q_trans.detach(), target_position)
+            fine_voxels = self.fine_voxelizer(points, colors, boxes_B6=box)
+            cond_fine = cond
+            if cond is not None and cfg.fine.context:
+                cond_fine = cond + self.fine_context(field_.amax(dim=(2, 3, 4)))
+            v_fine = self.fine_encoder(fine_voxels, cond_fine)
+            q_fine = self.heads.translation(1, v_fine)
+            fields.append(v_fine)
+            q_last, d_last = q_fine, cfg.fine.grid_size
+        if target_position is not None:  # teacher forcing: read the heads' local features at the label voxel
+            index = self.voxel_of(target_position, box, d_last)
+        else:
+            index = q_last.detach().reshape(B, -1).argmax(-1)
+        q_rot, q_open, q_collide = self.heads.actions(fields, index, lang, proprio)
+        outs = [q_trans] + ([q_fine, box] if q_fine is not None else []) + [q_rot, q_open, q_collide, v, voxels]
+        if logits is not None:
+            outs += [logits, targets]
+        return tuple(outs)
 
 
 # ======================================================================================
 # Actor
 # ======================================================================================
 class GreedyAction(TensorDictModuleBase):
-    """Argmax of each Q-function -> a keyframe action for the env (paper eq. (5))."""
+    """Argmax of each Q-function -> a keyframe action for the env (paper eq. (5)); the position is the centre of the
+    last translation level's best voxel."""
 
     def __init__(self, cfg: NSactorConfig):
         super().__init__()
         self.cfg = cfg
-        self.in_keys = [A.Q_TRANS, A.Q_ROT, A.Q_OPEN, A.Q_COLLIDE]
+        self.fine = bool(cfg.fine.grid_size)
+        self.in_keys = [A.Q_TRANS, A.Q_ROT, A.Q_OPEN, A.Q_COLLIDE] + ([A.Q_TRANS_FINE, A.FINE_BOX] if self.fine else [])
         self.out_keys = [(K.ACTION, f) for f in K.ACTION_FIELDS]
-        b = torch.tensor(cfg.bounds, dtype=torch.float32)
-        self.register_buffer("_lo", b[:3], persistent=False)
-        self.register_buffer("_size", (b[3:] - b[:3]) / cfg.grid_size, persistent=False)
+        self.register_buffer("_bounds", torch.tensor(cfg.bounds, dtype=torch.float32), persistent=False)
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
-        q_trans = td.get(A.Q_TRANS)
-        B, D = q_trans.shape[0], q_trans.shape[-1]
-        flat = q_trans.reshape(B, -1).argmax(-1)
-        idx = torch.stack([flat // (D * D), (flat // D) % D, flat % D], dim=-1)
-        pos = self._lo + (idx.float() + 0.5) * self._size
+        q = td.get(A.Q_TRANS_FINE if self.fine else A.Q_TRANS)
+        B, D = q.shape[0], q.shape[-1]
+        box = td.get(A.FINE_BOX) if self.fine else self._bounds.expand(B, 6)
+        idx = flat_to_index(q.reshape(B, -1).argmax(-1), D)
+        pos = box[:, :3] + (idx.float() + 0.5) * (box[:, 3:] - box[:, :3]) / D
         bins = td.get(A.Q_ROT).argmax(-1)
         quat = torch.from_numpy(discrete_euler_to_quat(bins.cpu().numpy(), ROTATION_RESOLUTION_DEG)).float()
         td.set((K.ACTION, K.POSITION), pos)
@@ -339,50 +495,50 @@ class GreedyAction(TensorDictModuleBase):
 
 
 class NSactorActor(TensorDictSequential):
-    """``PrepareInputs -> NSactorNet -> GreedyAction`` as one TorchRL policy (works on unbatched env data).
+    """``q_network (PrepareInputs -> NSactorNet) -> GreedyAction`` as one TorchRL policy (works on unbatched env
+    data). ``NSactorLoss`` runs the same ``q_network``.
 
-    ``record_visuals=True`` keeps ``voxels`` and ``q_trans`` in the output (for rerun logging); otherwise the
-    large intermediate tensors are dropped from what the policy returns to the env/collector.
+    ``record_visuals=True`` keeps ``voxels`` and the Q volumes in the output (for rerun logging); otherwise the large
+    intermediate tensors are dropped from what the policy returns to the env/collector.
     """
 
     def __init__(self, cfg: NSactorConfig, language_encoder=None, record_visuals: bool = False,
                  cached_inference: bool = True):
         self.cfg = cfg
         net = NSactorNet(cfg)
-        outs = [A.Q_TRANS, A.Q_ROT, A.Q_OPEN, A.Q_COLLIDE, VOLUME]
-        if cfg.predictor == "var":
-            outs += [A.TOKEN_LOGITS, A.TOKEN_TARGETS]
-        super().__init__(
+        net.use_kv_cache = cached_inference
+        in_keys = [A.POINT_CLOUD, A.POINT_COLORS, A.LANG_EMBEDDING, K.PROPRIO, A.TARGET_POSITION]
+        # strict=False: the teacher-forcing target is absent at inference and arrives as None
+        qnet = TensorDictSequential(
             PrepareInputs(cfg, language_encoder),
-            TensorDictModule(net, in_keys=[A.VOXELS, A.LANG_EMBEDDING, K.PROPRIO], out_keys=outs),
-            GreedyAction(cfg),
+            TensorDictModule(net, in_keys=in_keys, out_keys=net.output_keys(), strict=False),
         )
+        super().__init__(qnet, GreedyAction(cfg))
         self.record_visuals = record_visuals
-        self.cached_inference = cached_inference
+
+    @property
+    def q_network(self) -> TensorDictSequential:
+        return self.module[0]
 
     @property
     def net(self) -> NSactorNet:
-        return self.module[1].module
+        return self.module[0].module[1].module
 
     @property
     def prepare(self) -> PrepareInputs:
-        return self.module[0]
+        return self.module[0].module[0]
 
     def forward(self, tensordict: TensorDictBase, *args, **kwargs) -> TensorDictBase:
         unbatched = tensordict.batch_dims == 0
         td = tensordict.unsqueeze(0) if unbatched else tensordict
-        if not self.training and self.cached_inference and self.cfg.predictor == "var":
-            self.prepare(td)
-            outs = self.net(td.get(A.VOXELS), td.get(A.LANG_EMBEDDING), td.get(K.PROPRIO), cached=True)
-            for k, v in zip(self.module[1].out_keys, outs, strict=True):
-                td.set(k, v)
-            self.module[2](td)
-        else:
-            td = super().forward(td, *args, **kwargs)
+        if A.TARGET_POSITION in td.keys():
+            raise KeyError(f"{A.TARGET_POSITION!r} is the loss's teacher-forcing input; it must not reach the policy")
+        td = super().forward(td, *args, **kwargs)
         if not self.training:
-            drop = [VOLUME, A.TOKEN_LOGITS, A.TOKEN_TARGETS, A.Q_ROT, A.Q_OPEN, A.Q_COLLIDE, A.LANG_EMBEDDING]
+            drop = [VOLUME, A.TOKEN_LOGITS, A.TOKEN_TARGETS, A.Q_ROT, A.Q_OPEN, A.Q_COLLIDE, A.LANG_EMBEDDING,
+                    A.POINT_CLOUD, A.POINT_COLORS]
             if not self.record_visuals:
-                drop += [A.VOXELS, A.Q_TRANS]
+                drop += [A.VOXELS, A.Q_TRANS, A.Q_TRANS_FINE, A.FINE_BOX]
             td = td.exclude(*drop)
         if unbatched:
             td = td.squeeze(0)
@@ -399,7 +555,7 @@ def translation_index(position_B3: torch.Tensor, bounds, grid_size: int) -> torc
     b = torch.as_tensor(bounds, dtype=torch.float32, device=position_B3.device)
     size = (b[3:] - b[:3]) / grid_size
     idx = torch.floor((position_B3.float() - b[:3]) / (size + 1e-12)).long().clamp(0, grid_size - 1)
-    return (idx[:, 0] * grid_size + idx[:, 1]) * grid_size + idx[:, 2]
+    return index_to_flat(idx, grid_size)
 
 
 def soft_cross_entropy(logits_BN: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -412,10 +568,11 @@ def soft_cross_entropy(logits_BN: torch.Tensor, target: torch.Tensor) -> torch.T
 class NSactorLoss(LossModule):
     """Behaviour cloning (eq. (6)) + weighted reconstruction (eq. (3), (7)) + auxiliary VAR token loss.
 
-    Reads: the actor's inputs (cameras, proprio, ``lang_embedding``), the labels ``("action", position /
-    rot_bins / gripper_open / ignore_collisions)``, and for the reconstruction ``("nerf", rgb / depth /
-    intrinsics / extrinsics / semantic)`` with ``nerf_valid``. Writes ``loss_trans``, ``loss_rot``,
-    ``loss_open``, ``loss_collide``, ``loss_recon``, ``loss_token`` and accuracy diagnostics.
+    Reads (``in_keys``): the actor's inputs (policy cameras, ``proprio``, and ``instruction`` or
+    ``lang_embedding``), the labels ``("action", position / rot_bins / gripper_open / ignore_collisions)``, and for
+    the reconstruction ``("nerf", rgb / intrinsics / extrinsics / semantic)`` with ``nerf_valid`` when present.
+    Writes ``loss_trans``, ``loss_rot``, ``loss_open``, ``loss_collide``, ``loss_recon``, ``loss_token`` and
+    accuracy diagnostics (``acc_*``: translation per level, exact and within one voxel; rotation; gripper; collision).
     """
 
     @dataclass
@@ -443,6 +600,12 @@ class NSactorLoss(LossModule):
         self._keys = self._AcceptedKeys()
         self._out_keys = list(LOSS_KEYS)
 
+    @property
+    def in_keys(self) -> list:
+        k = self._keys
+        return self.actor.prepare.camera_keys + [K.PROPRIO, K.INSTRUCTION, k.position, k.rot_bins, k.gripper_open,
+                                                 k.ignore_collisions]
+
     def _recon(self, td: TensorDictBase, generator=None) -> tuple[torch.Tensor, dict]:
         """GNFactor rendering loss on rays from the extra views of the rows that have them."""
         zero = torch.zeros((), device=td.get(VOLUME).device)
@@ -464,26 +627,35 @@ class NSactorLoss(LossModule):
         return self.field.reconstruction_loss(out, target_rgb, target_feat)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        D = self.cfg.grid_size
         k = self._keys
-        # labels first: the loss runs the network only (not GreedyAction, which would write the action keys)
-        trans_label = translation_index(tensordict.get(k.position), self.cfg.bounds, D)
+        missing = [key for key in (k.position, k.rot_bins, k.gripper_open, k.ignore_collisions)
+                   if key not in tensordict.keys(include_nested=True)]
+        if missing:
+            raise KeyError(f"NSactorLoss needs the action labels {missing}; demo batches from "
+                           f"nsactor.envs.dataset.load_demos carry them")
+        position = tensordict.get(k.position).float()
         rot_label = tensordict.get(k.rot_bins).long()
         open_label = tensordict.get(k.gripper_open).reshape(-1).long()
         collide_label = tensordict.get(k.ignore_collisions).reshape(-1).long()
-        td = self.actor.prepare(tensordict.copy())
-        module = self.actor.module[1]
-        # teacher forcing of the local rotation features: read them at the label's voxel (pool="max_local")
-        target = trans_label if self.cfg.heads_pool == "max_local" else None
-        outs = module.module(td.get(A.VOXELS), td.get(A.LANG_EMBEDDING), td.get(K.PROPRIO), target_index=target)
-        for key, value in zip(module.out_keys, outs, strict=True):
-            td.set(key, value)
+        # the actor's own Q-network, with the label position as the teacher-forcing input (not GreedyAction,
+        # which would write the action keys)
+        td = tensordict.copy()
+        td.set(A.TARGET_POSITION, position)
+        td = self.actor.q_network(td)
+        cfg = self.cfg
         B = td.batch_size[0]
+        D = cfg.grid_size
         q_trans = td.get(A.Q_TRANS).reshape(B, -1)
+        trans_label = translation_index(position, cfg.bounds, D)
+        levels = [(q_trans, trans_label, D)]
+        if cfg.fine.grid_size:
+            d = cfg.fine.grid_size
+            levels.append((td.get(A.Q_TRANS_FINE).reshape(B, -1), NSactorNet.voxel_of(position, td.get(A.FINE_BOX), d),
+                           d))
         q_rot = td.get(A.Q_ROT)
         q_open, q_collide = td.get(A.Q_OPEN), td.get(A.Q_COLLIDE)
         losses = {
-            A.LOSS_TRANS: soft_cross_entropy(q_trans, self._trans_target(trans_label)),
+            A.LOSS_TRANS: sum(soft_cross_entropy(q, self._trans_target(label, d)) for q, label, d in levels),
             A.LOSS_ROT: soft_cross_entropy(q_rot.reshape(-1, q_rot.shape[-1]),
                                            self._rot_target(rot_label.reshape(-1), q_rot.shape[-1])) * 3,
             A.LOSS_OPEN: F.cross_entropy(q_open, open_label),
@@ -499,14 +671,15 @@ class NSactorLoss(LossModule):
         else:
             losses[A.LOSS_TOKEN] = torch.zeros((), device=q_trans.device)
         with torch.no_grad():
-            pred = q_trans.argmax(-1)
-            pidx = torch.stack([pred // (D * D), (pred // D) % D, pred % D], -1)
-            lidx = torch.stack([trans_label // (D * D), (trans_label // D) % D, trans_label % D], -1)
+            diag = {}
+            for level, (q, label, d) in enumerate(levels):
+                name = "acc_trans" if level == 0 else "acc_trans_fine"
+                pidx, lidx = flat_to_index(q.argmax(-1), d), flat_to_index(label, d)
+                diag[name] = (q.argmax(-1) == label).float().mean()
+                diag[name + "_1"] = ((pidx - lidx).abs().amax(-1) <= 1).float().mean()  # within one voxel
             rot_err = (q_rot.argmax(-1) - rot_label).abs()
             rot_err = torch.minimum(rot_err, q_rot.shape[-1] - rot_err)
-            diag = {
-                "acc_trans": (pred == trans_label).float().mean(),
-                "acc_trans_1": ((pidx - lidx).abs().amax(-1) <= 1).float().mean(),  # within one voxel
+            diag |= {
                 "acc_rot_1": (rot_err <= 1).all(-1).float().mean(),  # every axis within one bin (5 deg)
                 "acc_rot": (q_rot.argmax(-1) == rot_label).all(-1).float().mean(),
                 "acc_open": (q_open.argmax(-1) == open_label).float().mean(),
@@ -515,12 +688,12 @@ class NSactorLoss(LossModule):
             diag |= {f"recon_{n}": v for n, v in parts.items()}
         return TensorDict({**losses, **diag}, batch_size=[])
 
-    def _trans_target(self, label_B: torch.Tensor) -> torch.Tensor:
+    def _trans_target(self, label_B: torch.Tensor, D: int) -> torch.Tensor:
         """One-hot (sigma 0) or Gaussian-smoothed distribution over the D^3 voxels around the label voxel."""
-        D, sigma = self.cfg.grid_size, self.cfg.trans_label_sigma
+        sigma = self.cfg.trans_label_sigma
         if sigma <= 0:
             return label_B
-        idx = torch.stack([label_B // (D * D), (label_B // D) % D, label_B % D], -1).float()  # [B, 3]
+        idx = flat_to_index(label_B, D).float()  # [B, 3]
         grid = torch.arange(D, device=label_B.device, dtype=torch.float32)
         g = [torch.exp(-0.5 * ((grid[None] - idx[:, i, None]) / sigma) ** 2) for i in range(3)]  # [B, D] each
         t = g[0][:, :, None, None] * g[1][:, None, :, None] * g[2][:, None, None, :]
@@ -558,29 +731,32 @@ def trainable_parameters(module: nn.Module):
     return [p for p in module.parameters() if p.requires_grad]
 
 
-def make_optimizer(loss: NSactorLoss, lr: float = 5e-4, weight_decay: float = 1e-6, betas=(0.9, 0.999)):
-    """LAMB (You et al.) from timm, PerAct/GNFactor's optimizer and settings (lr 5e-4, weight decay 1e-6)."""
+OPTIMIZERS = ("lamb", "adamw")
+
+
+def make_optimizer(loss: NSactorLoss, lr: float = 5e-4, weight_decay: float = 1e-6, betas=(0.9, 0.999),
+                   name: str = "lamb"):
+    """LAMB (You et al.) from timm, PerAct/GNFactor's optimizer and settings (lr 5e-4, weight decay 1e-6), or AdamW.
+
+    LAMB scales each layer's Adam step to ``lr`` times the layer's weight norm, so its ``lr`` is a *relative* step
+    per update: the right value for a few thousand steps from scratch is far above PerAct's 5e-4 for 600k steps
+    (``docs/experiments.md``)."""
+    if name not in OPTIMIZERS:
+        raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {name!r}")
+    if name == "adamw":
+        return torch.optim.AdamW(trainable_parameters(loss), lr=lr, weight_decay=weight_decay, betas=betas)
     from timm.optim import Lamb
 
-    return Lamb(trainable_parameters(loss), lr=lr, weight_decay=weight_decay, betas=betas)
+    # foreach: the multi-tensor update (timm enables it only on CUDA by default)
+    return Lamb(trainable_parameters(loss), lr=lr, weight_decay=weight_decay, betas=betas, foreach=True)
 
 
 def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:
     return int(sum(p.numel() for p in module.parameters() if p.requires_grad or not trainable_only))
 
 
-def lang_table(instructions: list[str], encoder) -> torch.Tensor:
-    """Embeddings of a dataset's instruction vocabulary, so batches look them up by ``instruction_id``."""
-    return encoder.encode(list(instructions)).float()
-
-
-def attach_language(batch: TensorDictBase, table: torch.Tensor) -> TensorDictBase:
-    batch.set(A.LANG_EMBEDDING, table[batch.get(INSTRUCTION_ID).reshape(-1).long()])
-    return batch
-
-
 __all__ = [
-    "NSactorConfig", "NSactorNet", "NSactorActor", "NSactorLoss", "PrepareInputs", "GreedyAction",
-    "make_actor", "make_loss", "make_optimizer", "count_parameters", "translation_index", "lang_table",
-    "attach_language", "depth_to_world_points", "VOLUME",
+    "NSactorConfig", "FineLevelConfig", "NSactorNet", "NSactorActor", "NSactorLoss", "PrepareInputs",
+    "GreedyAction", "make_actor", "make_loss", "make_optimizer", "count_parameters", "translation_index",
+    "depth_to_world_points", "VOLUME", "MODEL_SCHEMA_VERSION", "NUM_ROTATION_BINS",
 ]

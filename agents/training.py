@@ -10,18 +10,33 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
+import math
 from pathlib import Path
 
+import numpy as np
 import torch
+from nsactor.envs import keys as K
+from nsactor.envs import registered_tasks
 from nsactor.envs.collection import CollectionConfig, collect_demos
-from nsactor.envs.dataset import DatasetError, load_demos, read_metadata
+from nsactor.envs.dataset import INSTRUCTION_ID, DatasetError, load_demos, read_metadata
+from nsactor.envs.geometry import quat_to_euler_xyz_deg
 from nsactor.modules.condenser import birds_eye_view
 from nsactor.modules.teachers import MiniLMLanguageEncoder, SemanticLabelTeacher
+from nsactor.modules.voxelizer import Voxelizer
 from nsactor.modules.vqvae import MultiScaleVQVAE
 from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDictBase
 
-from .checkpoint import load_checkpoint, rng_state, save_checkpoint
-from .nsactor import NSactorActor, NSactorConfig, NSactorLoss, PrepareInputs, make_actor, make_loss
+from .checkpoint import CheckpointError, load_checkpoint, rng_state, save_checkpoint
+from .nsactor import (
+    MODEL_SCHEMA_VERSION,
+    NSactorActor,
+    NSactorConfig,
+    NSactorLoss,
+    PrepareInputs,
+    make_actor,
+    make_loss,
+)
 from .vqvae_pretrain import load_vqvae_checkpoint, pretrain_vqvae, save_vqvae_checkpoint
 
 
@@ -64,13 +79,14 @@ def make_dataset(data_cfg: DictConfig, tasks: list[str], demos_per_task: int, se
 def bev_maps(dataset, cfg: NSactorConfig, max_maps: int = 4096, batch: int = 32) -> torch.Tensor:
     """Bird's-eye maps of the dataset's keyframe observations (the maps the tokenizer is trained on)."""
     prep = PrepareInputs(cfg)
+    voxelizer = Voxelizer(cfg.voxelizer_config(0))
     data = dataset.data
     n = min(len(data), max_maps)
     idx = torch.linspace(0, len(data) - 1, n).long()
     maps = []
     for i in range(0, n, batch):
         rows = data[idx[i:i + batch]].clone()
-        maps.append(birds_eye_view(prep.voxelize(rows), cfg.map_size))
+        maps.append(birds_eye_view(voxelizer(*prep.point_cloud(rows)), cfg.map_size, features=cfg.voxel_features))
     return torch.cat(maps)
 
 
@@ -113,6 +129,7 @@ def build_agent(cfg: NSactorConfig, semantic_labels: list[str] | None, tokenizer
 def training_payload(loss: NSactorLoss, optimizer, step: int, cfg: NSactorConfig, run_cfg: DictConfig,
                      sampler_generator: torch.Generator | None, metrics: dict) -> dict:
     return {
+        "model_schema": MODEL_SCHEMA_VERSION,
         "model_config": cfg.to_dict(),
         "run_config": OmegaConf.to_container(run_cfg, resolve=True),
         "loss_state": loss.state_dict(),
@@ -128,9 +145,19 @@ def save_training_checkpoint(path: Path, **kw) -> None:
     save_checkpoint(path, training_payload(**kw))
 
 
+def load_training_checkpoint(path) -> dict:
+    """A training checkpoint of this code's model schema (older layouts are refused with a clear error)."""
+    data = load_checkpoint(path)
+    found = data.get("model_schema", 1)
+    if found != MODEL_SCHEMA_VERSION:
+        raise CheckpointError(f"{path}: model schema version {found}, this code reads version {MODEL_SCHEMA_VERSION} "
+                              f"(the model's layout changed; retrain with this version)")
+    return data
+
+
 def load_policy(checkpoint: str, record_visuals: bool = False) -> NSactorActor:
     """An eval-mode actor from a training checkpoint (used inside evaluation workers)."""
-    data = load_checkpoint(checkpoint)
+    data = load_training_checkpoint(checkpoint)
     cfg = NSactorConfig.from_dict(data["model_config"])
     actor = make_actor(cfg, language_encoder(), record_visuals=record_visuals)
     prefix = "actor."
@@ -139,7 +166,98 @@ def load_policy(checkpoint: str, record_visuals: bool = False) -> NSactorActor:
     return actor.eval()
 
 
-def dataset_for_training(root: Path, train_cfg: DictConfig, seed: int):
+def dataset_for_training(root: Path, train_cfg: DictConfig, seed: int, demos_per_task: int | None = None):
+    """The training split: the first ``demos_per_task`` demos of every task (a folder may hold more, e.g. the
+    probe's held-out demos), task-uniform batches, SE(3) augmentation as configured."""
     return load_demos(root, batch_size=int(train_cfg.batch_size), task_uniform=bool(train_cfg.task_uniform),
                       se3_augmentation=bool(train_cfg.se3_augmentation), seed=seed,
-                      keyframes_only=not bool(train_cfg.get("use_augmentation_frames", True)))
+                      keyframes_only=not bool(train_cfg.get("use_augmentation_frames", True)),
+                      episodes=range(demos_per_task) if demos_per_task is not None else None)
+
+
+# --------------------------------------------------------------------------------------------
+# model config and optimization
+# --------------------------------------------------------------------------------------------
+def model_config(model_cfg: DictConfig, cameras) -> NSactorConfig:
+    """``NSactorConfig`` of a recipe's ``model`` group: the preset, the predictor, then ``model.overrides``
+    (nested like the config itself, e.g. ``+model.overrides.fine.half_size=0.2``)."""
+    base = NSactorConfig.preset(model_cfg.preset, predictor=model_cfg.predictor, cameras=tuple(cameras)).to_dict()
+    overrides = model_cfg.get("overrides") or {}
+    overrides = OmegaConf.to_container(overrides, resolve=True) if isinstance(overrides, DictConfig) else overrides
+
+    def merge(dst: dict, src: dict, path: str = "model.overrides"):
+        for k, v in src.items():
+            if k not in dst:
+                raise KeyError(f"{path}.{k}: no such model setting; valid keys here: {sorted(dst)}")
+            if isinstance(v, dict) and isinstance(dst[k], dict):
+                merge(dst[k], v, f"{path}.{k}")
+            else:
+                dst[k] = v
+
+    merge(base, overrides)
+    return NSactorConfig.from_dict(base)
+
+
+def learning_rate(train_cfg: DictConfig, step: int, progress: float) -> float:
+    """Linear warm-up over ``warmup_steps``, then constant or cosine decay to zero over ``progress`` in [0, 1]
+    (the fraction of the step budget, or of the wall-clock budget of a probe); a pure function, so resuming needs no
+    scheduler state."""
+    base, warm = float(train_cfg.lr), int(train_cfg.warmup_steps)
+    scale = min(1.0, (step + 1) / warm) if warm > 0 else 1.0
+    if train_cfg.lr_schedule == "cosine":
+        scale *= 0.5 * (1.0 + math.cos(math.pi * min(max(progress, 0.0), 1.0)))
+    elif train_cfg.lr_schedule != "constant":
+        raise ValueError(f"train.lr_schedule must be 'constant' or 'cosine', got {train_cfg.lr_schedule!r}")
+    return base * scale
+
+
+def train_step(loss: NSactorLoss, optimizer, batch, lr: float) -> tuple[torch.Tensor, TensorDictBase]:
+    """One optimization step on ``batch``; returns the total loss and the named losses / diagnostics."""
+    for group in optimizer.param_groups:
+        group["lr"] = lr
+    losses = loss(batch)
+    total = NSactorLoss.total(losses)
+    optimizer.zero_grad(set_to_none=True)
+    total.backward()
+    optimizer.step()
+    return total.detach(), losses.detach()
+
+
+# --------------------------------------------------------------------------------------------
+# accuracy of the greedy policy on demo rows (no teacher forcing)
+# --------------------------------------------------------------------------------------------
+@torch.no_grad()
+def action_accuracy(actor: NSactorActor, dataset, batch_size: int = 32) -> dict:
+    """Per-head accuracy of the actor's greedy actions on every row of ``dataset`` (unaugmented), overall and per
+    task: translation within 1 cm and 2 cm of the label position, rotation within 5 and 10 degrees on every Euler
+    axis (the label's continuous angles against the predicted bin centres, wrapped), gripper and collision."""
+    was_training = actor.training
+    actor.eval()
+    data, names = dataset.data, dataset.instructions
+    rows = []
+    for i in range(0, len(data), batch_size):
+        b = data[i:i + batch_size].clone()
+        b.set(K.INSTRUCTION, [names[j] for j in b.get(INSTRUCTION_ID).reshape(-1).tolist()])
+        labels = b.get(K.ACTION).clone()
+        out = actor(b.exclude(K.ACTION))
+        err = (out[K.ACTION, K.POSITION] - labels[K.POSITION]).norm(dim=-1)
+        pred_e = quat_to_euler_xyz_deg(out[K.ACTION, K.QUATERNION].numpy())
+        true_e = quat_to_euler_xyz_deg(labels[K.QUATERNION].numpy())
+        d = np.abs((pred_e - true_e + 180.0) % 360.0 - 180.0).max(-1)
+        rows.append(torch.stack([
+            err <= 0.01, err <= 0.02, torch.from_numpy(d <= 5.0), torch.from_numpy(d <= 10.0),
+            out[K.ACTION, K.GRIPPER_OPEN].reshape(-1) == labels[K.GRIPPER_OPEN].reshape(-1),
+            out[K.ACTION, K.IGNORE_COLLISIONS].reshape(-1) == labels[K.IGNORE_COLLISIONS].reshape(-1),
+        ], -1).float())
+    actor.train(was_training)
+    hits = torch.cat(rows)
+    keys = ("trans_1cm", "trans_2cm", "rot_5deg", "rot_10deg", "gripper", "collision")
+
+    def summary(mask):
+        return {k: round(float(v), 4) for k, v in zip(keys, hits[mask].mean(0), strict=True)} | {
+            "rows": int(mask.sum())}
+
+    task_ids = data.get(K.TASK_ID).reshape(-1)
+    names_by_id = registered_tasks()
+    per_task = {names_by_id[int(t)]: summary(task_ids == t) for t in torch.unique(task_ids)}
+    return summary(torch.ones(len(hits), dtype=torch.bool)) | {"tasks": per_task}

@@ -484,6 +484,32 @@ class SE3Augmentation:
         return batch
 
 
+class InstructionText:
+    """Sample-time transform: the instruction text of every row (``instruction``, a ``NonTensorStack`` of str) from
+    its stored ``instruction_id``, so a sampled batch carries what a language-conditioned policy reads (the memmap
+    storage keeps ids only)."""
+
+    def __init__(self, instructions: list[str]):
+        self.instructions = list(instructions)
+
+    def __call__(self, batch: TensorDictBase) -> TensorDictBase:
+        ids = batch.get(INSTRUCTION_ID).reshape(-1).tolist()
+        batch.set(K.INSTRUCTION, [self.instructions[i] for i in ids])
+        return batch
+
+
+class _Chain:
+    """Apply sample-time transforms in order (a plain callable, as ``TensorDictReplayBuffer(transform=...)`` takes)."""
+
+    def __init__(self, *transforms):
+        self.transforms = [t for t in transforms if t is not None]
+
+    def __call__(self, batch: TensorDictBase) -> TensorDictBase:
+        for t in self.transforms:
+            batch = t(batch)
+        return batch
+
+
 def rotation_bins_to_quaternion(bins: torch.Tensor) -> torch.Tensor:
     """Label bins ``[B, 3]`` back to quaternions (wxyz), PerAct's inverse discretization."""
     return torch.from_numpy(discrete_euler_to_quat(bins.numpy())).float()
@@ -509,7 +535,8 @@ class DemoDataset:
 
 def load_demos(root: str | os.PathLike, *, batch_size: int | None = None, task_uniform: bool = True,
                se3_augmentation: SE3AugmentationConfig | bool | None = None, tasks: list[str] | None = None,
-               keyframes_only: bool = False, seed: int | None = None, verify: bool = True) -> DemoDataset:
+               keyframes_only: bool = False, seed: int | None = None, verify: bool = True,
+               episodes: range | list[int] | None = None) -> DemoDataset:
     """Open ``root`` as a :class:`DemoDataset` whose ``.buffer`` is a ``TensorDictReplayBuffer`` ready to sample.
 
     Args:
@@ -518,6 +545,9 @@ def load_demos(root: str | os.PathLike, *, batch_size: int | None = None, task_u
         se3_augmentation: PerAct SE(3) augmentation at sample time (``True`` for the defaults).
         tasks: restrict to these task names (default: all tasks of the dataset).
         keyframes_only: drop PerAct demo-augmentation rows.
+        episodes: keep only the demos whose per-task index (``Episode.index``, the ``i`` of
+            ``episode_seeds(seed, task, n)[i]``) is in this collection, e.g. ``range(10)`` for training and
+            ``range(10, 15)`` for a held-out split.
         seed: seed of the sampler and augmentation generator.
         verify: check per-field checksums of the committed rows (reads the whole dataset once).
     """
@@ -541,22 +571,29 @@ def load_demos(root: str | os.PathLike, *, batch_size: int | None = None, task_u
         mask &= torch.isin(data[K.TASK_ID].reshape(-1), wanted)
     if keyframes_only:
         mask &= data[IS_KEYFRAME].reshape(-1)
+    if episodes is not None:
+        keep = {e.episode_id for e in meta.episodes if e.index in set(episodes)}
+        mask &= torch.isin(data[EPISODE_ID].reshape(-1), torch.tensor(sorted(keep), dtype=torch.int64))
     if not bool(mask.all()):
         data = data[mask]  # copies the selected rows into memory
     if len(data) == 0:
-        raise DatasetError(f"{root}: no rows left after selecting tasks={tasks} keyframes_only={keyframes_only}")
+        raise DatasetError(f"{root}: no rows left after selecting tasks={tasks} keyframes_only={keyframes_only} "
+                           f"episodes={episodes}")
     generator = torch.Generator().manual_seed(seed) if seed is not None else None
     sampler = TaskUniformSampler(data[K.TASK_ID], generator) if task_uniform else RandomSampler()
-    transform = None
+    augmentation = None
     if se3_augmentation:
         cfg = se3_augmentation if isinstance(se3_augmentation, SE3AugmentationConfig) else None
-        transform = SE3Augmentation(cfg, generator)
+        augmentation = SE3Augmentation(cfg, generator)
+    # every sample carries its instruction text, so a batch is a complete policy/loss input
     buffer = TensorDictReplayBuffer(storage=TensorStorage(data), sampler=sampler, batch_size=batch_size,
-                                    transform=transform, generator=generator)
+                                    transform=_Chain(InstructionText(instructions), augmentation),
+                                    generator=generator)
     return DemoDataset(root, meta, data, buffer, instructions, semantics)
 
 
 __all__ = [
-    "DatasetError", "DatasetSpec", "DemoDataset", "DemoWriter", "SE3Augmentation", "SE3AugmentationConfig",
+    "DatasetError", "DatasetSpec", "DemoDataset", "DemoWriter", "InstructionText", "SE3Augmentation",
+    "SE3AugmentationConfig",
     "TaskUniformSampler", "load_demos", "read_metadata", "NUM_ROTATION_BINS", "rotation_bins_to_quaternion",
 ]

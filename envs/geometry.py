@@ -16,12 +16,10 @@ from __future__ import annotations
 import warnings
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
-# PerAct / GNFactor scene bounds (x_min, y_min, z_min, x_max, y_max, z_max), metres, world frame.
-SCENE_BOUNDS = (-0.3, -0.5, 0.6, 0.7, 0.5, 1.6)
-ROTATION_RESOLUTION_DEG = 5  # PerAct `rotation_resolution`: 72 bins per Euler axis
-NUM_ROTATION_BINS = 360 // ROTATION_RESOLUTION_DEG
+# The bounds and the rotation discretization are defined once in a leaf module the model side imports too.
+from nsactor.modules.conventions import NUM_ROTATION_BINS, ROTATION_RESOLUTION_DEG, SCENE_BOUNDS  # noqa: F401
+from scipy.spatial.transform import Rotation
 
 
 def _np(x) -> np.ndarray:

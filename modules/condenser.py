@@ -148,13 +148,14 @@ class DimensionExpander(nn.Module):
         return self.expand(x)
 
 
-def birds_eye_view(voxels_B10DDD: torch.Tensor, map_size: int) -> torch.Tensor:
+def birds_eye_view(voxels_B10DDD: torch.Tensor, map_size: int, features: str = "peract") -> torch.Tensor:
     """Parameter-free condensation: the colour of the topmost occupied voxel of every (x, y) column.
 
     ``[B, 10, X, Y, Z]`` PerAct voxel features -> ``[B, 3, map_size, map_size]`` in [-1, 1] (empty columns -1),
     rows along world x and columns along world y as :class:`DimensionCondenser`'s maps. NSactor's tokenizer is
     pretrained on these maps, and the learned condenser adds a residual to them, so the frozen tokenizer sees
-    familiar maps from the first training step.
+    familiar maps from the first training step. ``features`` names the voxel layout (colours in [0, 1] for
+    ``"peract"``, in [-1, 1] for ``"local"``; see :mod:`nsactor.modules.voxelizer`).
     """
     from .voxelizer import OCCUPANCY_CHANNEL, RGB_CHANNELS
 
@@ -167,7 +168,8 @@ def birds_eye_view(voxels_B10DDD: torch.Tensor, map_size: int) -> torch.Tensor:
     rgb = voxels_B10DDD[:, RGB_CHANNELS]  # [B, 3, X, Y, Z]
     idx = (top - 1).clamp(min=0)[:, None, :, :, None].expand(-1, 3, -1, -1, 1)
     colour = rgb.gather(-1, idx).squeeze(-1)  # [B, 3, X, Y]
-    bev = torch.where((top > 0)[:, None], colour * 2.0 - 1.0, torch.full_like(colour, -1.0))
+    colour = colour * 2.0 - 1.0 if features == "peract" else colour
+    bev = torch.where((top > 0)[:, None], colour, torch.full_like(colour, -1.0))
     if bev.shape[-1] != map_size:
         bev = F.interpolate(bev, size=(map_size, map_size), mode="nearest")
     return bev

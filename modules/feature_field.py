@@ -35,7 +35,7 @@ from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
-from nsactor.envs.geometry import SCENE_BOUNDS
+from nsactor.modules.conventions import SCENE_BOUNDS
 from torch import nn
 
 

@@ -14,6 +14,12 @@ batches of 1-8 voxel grids (GNFactor: batch 1 per GPU), where BatchNorm's batch 
 and differ between training and evaluation; GroupNorm's per-sample statistics behave the same in
 both modes and at any batch size.
 
+Conditioning (``cond_dim > 0``): FiLM after every normalization, ``x <- norm(x) * (1 + gamma) + beta`` with
+``(gamma, beta)`` per layer and channel from one linear map of a condition vector (language + proprio in NSactor),
+zero-initialized so the network starts unconditioned. Conditioning every level, not only the output volume, lets the
+instruction select features where they are computed (FiLM, Perez et al.; the grounding the previous design lacked:
+one FiLM of the 16-channel output volume).
+
 Memory format: the forward pass runs in ``torch.channels_last_3d`` (2-3x faster fwd+bwd for these
 small-channel 3D convs on CPU, measured), so the output has that memory format; shape and values are
 unaffected, and ``.contiguous()`` gives the default layout if a consumer needs it.
@@ -24,6 +30,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 
@@ -38,6 +45,7 @@ class UNet3DConfig:
         norm: ``"group"`` (GroupNorm) or ``"none"``.
         norm_groups: GroupNorm groups (GNFactor's 2D 'group' norm uses 4); must divide every width.
         negative_slope: LeakyReLU slope (InPlaceABN's default leaky_relu slope is 0.01).
+        cond_dim: size of the FiLM condition vector (0: unconditioned, GNFactor's encoder).
     """
 
     in_channels: int = 10
@@ -46,8 +54,11 @@ class UNet3DConfig:
     norm: str = "group"
     norm_groups: int = 4
     negative_slope: float = 0.01
+    cond_dim: int = 0
 
     def __post_init__(self):
+        if not isinstance(self.cond_dim, int) or self.cond_dim < 0:
+            raise ValueError(f"cond_dim must be an int >= 0, got {self.cond_dim!r}")
         self.channels = tuple(self.channels)
         if len(self.channels) != 4 or any(not isinstance(c, int) or c < 1 for c in self.channels):
             raise ValueError(f"channels must be 4 positive ints (one per level), got {self.channels!r}")
@@ -59,29 +70,42 @@ class UNet3DConfig:
             raise ValueError(f"norm_groups={self.norm_groups} must divide every width in {self.channels}")
 
 
-def _norm_act(cfg: UNet3DConfig, channels: int) -> nn.Sequential:
-    norm = nn.GroupNorm(cfg.norm_groups, channels) if cfg.norm == "group" else nn.Identity()
-    return nn.Sequential(norm, nn.LeakyReLU(cfg.negative_slope, inplace=True))
+class _NormAct(nn.Module):
+    """Norm, optional FiLM (``film = (gamma, beta)``, ``[B, C]`` each), LeakyReLU."""
+
+    def __init__(self, cfg: UNet3DConfig, channels: int):
+        super().__init__()
+        self.norm = nn.GroupNorm(cfg.norm_groups, channels) if cfg.norm == "group" else nn.Identity()
+        self.slope = cfg.negative_slope
+
+    def forward(self, x: torch.Tensor, film: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+        x = self.norm(x)
+        if film is not None:
+            gamma, beta = film
+            x = torch.addcmul(beta[:, :, None, None, None], x, 1.0 + gamma[:, :, None, None, None])
+        return F.leaky_relu(x, self.slope, inplace=True)
 
 
-class _ConvNormAct(nn.Sequential):
+class _ConvNormAct(nn.Module):
     def __init__(self, cfg: UNet3DConfig, c_in: int, c_out: int, stride: int = 1):
+        super().__init__()
         # No conv bias when a norm follows (it would be cancelled), as GNFactor's ConvBnReLU3D.
-        super().__init__(
-            nn.Conv3d(c_in, c_out, 3, stride=stride, padding=1, bias=cfg.norm == "none"),
-            *_norm_act(cfg, c_out),
-        )
+        self.conv = nn.Conv3d(c_in, c_out, 3, stride=stride, padding=1, bias=cfg.norm == "none")
+        self.norm_act = _NormAct(cfg, c_out)
+
+    def forward(self, x: torch.Tensor, film=None) -> torch.Tensor:
+        return self.norm_act(self.conv(x), film)
 
 
 class _UpNormAct(nn.Module):
     def __init__(self, cfg: UNet3DConfig, c_in: int, c_out: int):
         super().__init__()
         self.up = nn.ConvTranspose3d(c_in, c_out, 3, stride=2, padding=1, bias=cfg.norm == "none")
-        self.norm_act = _norm_act(cfg, c_out)
+        self.norm_act = _NormAct(cfg, c_out)
 
-    def forward(self, x: torch.Tensor, skip: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, skip: torch.Tensor, film=None) -> torch.Tensor:
         # output_size picks output_padding in {0, 1} so the result matches the skip (odd sizes).
-        return skip + self.norm_act(self.up(x, output_size=skip.shape[-3:]))
+        return skip + self.norm_act(self.up(x, output_size=skip.shape[-3:]), film)
 
 
 class UNet3D(nn.Module):
@@ -102,31 +126,55 @@ class UNet3D(nn.Module):
         c0, c1, c2, c3 = cfg.channels
         # 1. encoder: full resolution, then three stride-2 levels, each followed by a stride-1 conv
         self.conv0 = _ConvNormAct(cfg, cfg.in_channels, c0)
-        self.down1 = nn.Sequential(_ConvNormAct(cfg, c0, c1, stride=2), _ConvNormAct(cfg, c1, c1))
-        self.down2 = nn.Sequential(_ConvNormAct(cfg, c1, c2, stride=2), _ConvNormAct(cfg, c2, c2))
-        self.down3 = nn.Sequential(_ConvNormAct(cfg, c2, c3, stride=2), _ConvNormAct(cfg, c3, c3))
+        self.down = nn.ModuleList([
+            _ConvNormAct(cfg, c0, c1, stride=2), _ConvNormAct(cfg, c1, c1),
+            _ConvNormAct(cfg, c1, c2, stride=2), _ConvNormAct(cfg, c2, c2),
+            _ConvNormAct(cfg, c2, c3, stride=2), _ConvNormAct(cfg, c3, c3),
+        ])
         # 2. decoder: transposed convs with additive skips
         self.up2 = _UpNormAct(cfg, c3, c2)
         self.up1 = _UpNormAct(cfg, c2, c1)
         self.up0 = _UpNormAct(cfg, c1, c0)
         # 3. 1x1x1 head
         self.head = nn.Conv3d(c0, cfg.out_channels, 1)
+        # 4. FiLM: one (gamma, beta) pair per normalized layer, from one linear map of the condition
+        self._film_widths = [c0, c1, c1, c2, c2, c3, c3, c2, c1, c0]
+        self.film = nn.Linear(cfg.cond_dim, 2 * sum(self._film_widths)) if cfg.cond_dim else None
+        if self.film is not None:
+            nn.init.zeros_(self.film.weight)
+            nn.init.zeros_(self.film.bias)
 
-    def forward(self, voxels_BCDHW: torch.Tensor) -> torch.Tensor:
+    def _films(self, cond_BK: torch.Tensor | None) -> list:
+        if self.film is None:
+            if cond_BK is not None:
+                raise ValueError("this UNet3D has cond_dim=0 and takes no condition")
+            return [None] * len(self._film_widths)
+        if cond_BK is None or cond_BK.ndim != 2 or cond_BK.shape[1] != self.cfg.cond_dim:
+            got = None if cond_BK is None else tuple(cond_BK.shape)
+            raise ValueError(f"expected a condition [B, {self.cfg.cond_dim}], got {got}")
+        out, params = [], self.film(cond_BK)
+        o = 0
+        for w in self._film_widths:
+            out.append((params[:, o:o + w], params[:, o + w:o + 2 * w]))
+            o += 2 * w
+        return out
+
+    def forward(self, voxels_BCDHW: torch.Tensor, cond_BK: torch.Tensor | None = None) -> torch.Tensor:
         if voxels_BCDHW.ndim != 5 or voxels_BCDHW.shape[1] != self.cfg.in_channels:
             raise ValueError(
                 f"expected voxels [B, {self.cfg.in_channels}, D, H, W], got shape {tuple(voxels_BCDHW.shape)}"
             )
         if min(voxels_BCDHW.shape[-3:]) < 2:
             raise ValueError(f"spatial size must be >= 2, got {tuple(voxels_BCDHW.shape[-3:])}")
+        films = self._films(cond_BK)
         # channels-last 3D: 2-3x faster fwd+bwd for these small-channel 3D convs on CPU (oneDNN,
         # measured at D=48, B=4); the output keeps that memory format.
-        voxels_BCDHW = voxels_BCDHW.contiguous(memory_format=torch.channels_last_3d)
-        f0 = self.conv0(voxels_BCDHW)  # c0 @ D      (100)
-        f1 = self.down1(f0)  # c1 @ D/2   (50)
-        f2 = self.down2(f1)  # c2 @ D/4   (25)
-        x = self.down3(f2)  # c3 @ D/8   (13)
-        x = self.up2(x, f2)
-        x = self.up1(x, f1)
-        x = self.up0(x, f0)
+        x = voxels_BCDHW.contiguous(memory_format=torch.channels_last_3d)
+        f0 = self.conv0(x, films[0])  # c0 @ D      (100)
+        f1 = self.down[1](self.down[0](f0, films[1]), films[2])  # c1 @ D/2   (50)
+        f2 = self.down[3](self.down[2](f1, films[3]), films[4])  # c2 @ D/4   (25)
+        x = self.down[5](self.down[4](f2, films[5]), films[6])  # c3 @ D/8   (13)
+        x = self.up2(x, f2, films[7])
+        x = self.up1(x, f1, films[8])
+        x = self.up0(x, f0, films[9])
         return self.head(x)

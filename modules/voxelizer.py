@@ -4,7 +4,9 @@ Layout: ``voxels_B10DDD[b, c, ix, iy, iz]``, i.e. the three spatial dims are wor
 order (PerAct's ``[B, X, Y, Z, C]`` grid, permuted channels-first as PerAct's agent does). z is the
 vertical axis.
 
-Channels (the order :data:`nsactor.agents.keys.VOXELS` documents):
+Two channel layouts (``VoxelizerConfig.features``), both 10 channels:
+
+``"peract"`` (the ``paper`` preset; the order :data:`nsactor.agents.keys.VOXELS` documents):
 
 ====== ===================================================================================
 0:3    scatter-mean of the world xyz of the points in the voxel, **raw metres** (see below)
@@ -14,6 +16,17 @@ Channels (the order :data:`nsactor.agents.keys.VOXELS` documents):
 ====== ===================================================================================
 
 Empty voxels hold zeros in channels 0:7.
+
+``"local"`` (the ``cpu`` preset's coarse-to-fine levels): channels 0:3 hold the mean position of the points *inside
+their voxel* (``2 * (mean - centre) / voxel_size`` in [-1, 1]), 3:6 the mean colour mapped to [-1, 1] (PerAct's
+``_norm_rgb``), 6 the occupancy and 7:10 the voxel index mapped to [-1, 1]. Nothing in it depends on where the box is
+in the world, so a crop around any point of the scene looks the same to the encoder wherever it is (measured: the
+absolute-position channels let a conv net key on where instead of what, ``learning-notes.md`` section 4), while the
+in-voxel offsets keep the sub-voxel geometry.
+
+**Boxes.** ``forward(..., boxes_B6=...)`` voxelizes each batch item in its own axis-aligned box ``(min xyz, max
+xyz)``: the fine level of the coarse-to-fine cascade re-voxelizes the point cloud in a small cube around the coarse
+level's choice (C2F-ARM).
 
 Why raw metres: PerAct's ``VoxelGrid.coords_to_bounding_voxel_grid`` scatter-means the raw point
 coordinates (no normalization; ``voxel/voxel_grid.py``), and GNFactor keeps it. The normalized index
@@ -38,7 +51,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from nsactor.envs.geometry import SCENE_BOUNDS
+from nsactor.modules.conventions import SCENE_BOUNDS
 from torch import nn
 
 NUM_VOXEL_CHANNELS = 10
@@ -47,6 +60,7 @@ XYZ_CHANNELS = slice(0, 3)
 RGB_CHANNELS = slice(3, 6)
 OCCUPANCY_CHANNEL = 6
 INDEX_CHANNELS = slice(7, 10)
+VOXEL_FEATURES = ("peract", "local")
 
 
 @dataclass
@@ -55,13 +69,18 @@ class VoxelizerConfig:
 
     Args:
         grid_size: voxels per side ``D`` (PerAct/GNFactor: 100, i.e. 1 cm voxels in a 1 m cube).
-        bounds: scene box ``(x_min, y_min, z_min, x_max, y_max, z_max)`` in metres, world frame.
+        bounds: scene box ``(x_min, y_min, z_min, x_max, y_max, z_max)`` in metres, world frame (the default box
+            when ``forward`` is not given per-item boxes).
+        features: channel layout, ``"peract"`` or ``"local"`` (module docstring).
     """
 
     grid_size: int = 100
     bounds: tuple[float, float, float, float, float, float] = SCENE_BOUNDS
+    features: str = "peract"
 
     def __post_init__(self):
+        if self.features not in VOXEL_FEATURES:
+            raise ValueError(f"features must be one of {VOXEL_FEATURES}, got {self.features!r}")
         if not isinstance(self.grid_size, int) or self.grid_size < 2:
             raise ValueError(f"grid_size must be an int >= 2, got {self.grid_size!r}")
         if len(self.bounds) != 6:
@@ -113,6 +132,7 @@ class Voxelizer(nn.Module):
         points_BN3: torch.Tensor,
         colors_BN3: torch.Tensor,
         valid_BN: torch.Tensor | None = None,
+        boxes_B6: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Voxelize.
 
@@ -120,6 +140,7 @@ class Voxelizer(nn.Module):
             points_BN3: world-frame points, metres.
             colors_BN3: float colours in [0, 1] (not checked per element, for speed).
             valid_BN: optional bool mask; False points are dropped.
+            boxes_B6: optional per-item boxes ``(min xyz, max xyz)``; default: ``cfg.bounds`` for every item.
 
         Returns:
             float32 ``[B, 10, D, D, D]`` voxel grid (layout in the module docstring).
@@ -140,31 +161,57 @@ class Voxelizer(nn.Module):
                 )
         d = self.cfg.grid_size
         dev = points_BN3.device
+        # "peract": float64, the arithmetic of geometry.point_to_voxel_index, so labels and voxels agree bit for bit.
+        # "local": float32 (2x cheaper), the arithmetic of the agent's own labels of box-relative voxels.
+        dtype = torch.float64 if self.cfg.features == "peract" else torch.float32
+        if boxes_B6 is None:
+            lo_B13 = self.bounds_min.to(dtype).view(1, 1, 3)
+            hi_B13 = self.bounds_max.to(dtype).view(1, 1, 3)
+            denom_B13 = self.index_denominator.to(dtype).view(1, 1, 3)
+        else:
+            if boxes_B6.shape != (B, 6):
+                raise ValueError(f"boxes must be [{B}, 6] (min xyz, max xyz), got {tuple(boxes_B6.shape)}")
+            boxes = boxes_B6.to(device=dev, dtype=dtype)
+            lo_B13, hi_B13 = boxes[:, None, :3], boxes[:, None, 3:]
+            if not bool((hi_B13 > lo_B13).all()):
+                raise ValueError("every box must satisfy min < max on every axis")
+            denom_B13 = (hi_B13 - lo_B13) / d + 1e-12
 
-        p64 = points_BN3.to(torch.float64)
-        keep_BN = torch.isfinite(p64).all(-1)
-        keep_BN &= ((p64 >= self.bounds_min) & (p64 <= self.bounds_max)).all(-1)
+        p = points_BN3.to(dtype)
+        keep_BN = torch.isfinite(p).all(-1)
+        keep_BN &= ((p >= lo_B13) & (p <= hi_B13)).all(-1)
         if valid_BN is not None:
             keep_BN &= valid_BN
-        idx_BN3 = self.voxel_indices(torch.nan_to_num(points_BN3))
-        voxel_BN = (idx_BN3[..., 0] * d + idx_BN3[..., 1]) * d + idx_BN3[..., 2]
-
-        # Flat output [B, 10, D^3] plus one dummy slot at the very end for dropped points. Channel c of
-        # item b at voxel v sits at (b * 10 + c) * D^3 + v.
+        # Work on the kept points only (a fine cube keeps ~10% of the cloud): one gather, then every op is smaller.
+        b_M, n_M = keep_BN.nonzero(as_tuple=True)
+        lo_M3 = lo_B13[:, 0].expand(B, 3)[b_M]
+        denom_M3 = denom_B13[:, 0].expand(B, 3)[b_M]
+        rel_M3 = (p[b_M, n_M] - lo_M3) / denom_M3
+        idx_M3 = torch.floor(rel_M3).clamp_(0, d - 1)
+        if self.cfg.features == "local":
+            # position inside the voxel, [-1, 1]; colours [-1, 1]
+            pos_M3 = ((rel_M3 - idx_M3) * 2.0 - 1.0).float()
+            col_M3 = colors_BN3[b_M, n_M].float() * 2.0 - 1.0
+        else:
+            pos_M3, col_M3 = points_BN3[b_M, n_M].float(), colors_BN3[b_M, n_M].float()
+        idx_M3 = idx_M3.long()
         n_vox = d**3
-        flat = torch.zeros(B * NUM_VOXEL_CHANNELS * n_vox + 1, dtype=torch.float32, device=dev)
-        base_B1 = (torch.arange(B, device=dev) * NUM_VOXEL_CHANNELS * n_vox).view(B, 1)
-        chan_7 = torch.arange(7, device=dev) * n_vox  # xyz, rgb, count
-        target_BN7 = base_B1.unsqueeze(-1) + chan_7 + voxel_BN.unsqueeze(-1)
-        target_BN7 = torch.where(keep_BN.unsqueeze(-1), target_BN7, flat.numel() - 1)
-        values_BN7 = torch.cat([points_BN3.float(), colors_BN3.float(), torch.ones(B, N, 1, device=dev)], dim=-1)
-        values_BN7 = torch.nan_to_num(values_BN7)  # dropped NaN points must not poison the dummy slot
-        flat.index_add_(0, target_BN7.reshape(-1), values_BN7.reshape(-1))
+        target_M = b_M * n_vox + (idx_M3[:, 0] * d + idx_M3[:, 1]) * d + idx_M3[:, 2]
 
-        grid_B10V = flat[:-1].view(B, NUM_VOXEL_CHANNELS, n_vox)
-        count_B1V = grid_B10V[:, OCCUPANCY_CHANNEL : OCCUPANCY_CHANNEL + 1]
-        grid_B10V[:, :6] /= count_B1V.clamp(min=1.0)
-        count_B1V.clamp_(max=1.0)  # counts are integers >= 0, so this is the occupancy
-        grid = grid_B10V.view(B, NUM_VOXEL_CHANNELS, d, d, d)
-        grid[:, INDEX_CHANNELS] = self.index_grid_3DDD
-        return grid
+        # One row of 7 sums (xyz, rgb, count) per voxel of every item: the result is already channels-last.
+        # (a flat index_add_ with one index per value: 2.7x faster than adding 7-wide rows, measured)
+        rows = torch.zeros(B * n_vox * 7, dtype=torch.float32, device=dev)
+        values_M7 = torch.cat([pos_M3, col_M3, torch.ones(len(b_M), 1, device=dev)], dim=-1)
+        target_M7 = target_M.unsqueeze(-1) * 7 + torch.arange(7, device=dev)
+        rows.index_add_(0, target_M7.reshape(-1), values_M7.reshape(-1))
+        rows = rows.view(B * n_vox, 7)
+
+        sums_BV7 = rows.view(B, n_vox, 7)
+        count_BV1 = sums_BV7[..., 6:7]
+        out = torch.empty(B, n_vox, NUM_VOXEL_CHANNELS, dtype=torch.float32, device=dev)
+        out[..., :6] = sums_BV7[..., :6] / count_BV1.clamp(min=1.0)
+        out[..., 6:7] = count_BV1.clamp(max=1.0)  # counts are integers >= 0, so this is the occupancy
+        index = self.index_grid_3DDD * 2.0 - 1.0 if self.cfg.features == "local" else self.index_grid_3DDD
+        out[..., 7:10] = index.reshape(3, n_vox).T
+        # [B, D, D, D, 10] in memory, [B, 10, D, D, D] logically: channels_last_3d, what the encoders run in
+        return out.view(B, d, d, d, NUM_VOXEL_CHANNELS).permute(0, 4, 1, 2, 3)

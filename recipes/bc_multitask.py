@@ -14,25 +14,27 @@ from __future__ import annotations
 
 import functools
 import json
-import math
 import time
 from pathlib import Path
 
 import hydra
 import torch
-from nsactor.agents.checkpoint import load_checkpoint, set_rng_state
-from nsactor.agents.nsactor import NSactorConfig, NSactorLoss, attach_language, count_parameters, lang_table
+from nsactor.agents.checkpoint import set_rng_state
+from nsactor.agents.nsactor import count_parameters
 from nsactor.agents.nsactor import make_optimizer as make_lamb
 from nsactor.agents.reporting import bar_chart, read_csv_logger, results_markdown, training_curves
 from nsactor.agents.rerun_viz import RerunEpisodeLogger, rerun_mode, show_recordings
 from nsactor.agents.training import (
     build_agent,
     dataset_for_training,
-    language_encoder,
+    learning_rate,
     load_policy,
+    load_training_checkpoint,
     make_dataset,
     make_tokenizer,
+    model_config,
     save_training_checkpoint,
+    train_step,
 )
 from nsactor.envs import eval_only_tasks, resolve_tasks
 from nsactor.envs.evaluation import EvalConfig, evaluate_policy
@@ -52,30 +54,21 @@ def make_env_config(eval_cfg: DictConfig, data_cfg: DictConfig, tasks: list[str]
 
 
 def make_buffer(cfg: DictConfig, tasks: list[str]):
-    root = make_dataset(cfg.data, tasks, int(cfg.demos_per_task), int(cfg.data.seed), progress=cfg.progress)
-    return dataset_for_training(root, cfg.train, int(cfg.seed))
+    n = int(cfg.demos_per_task)
+    root = make_dataset(cfg.data, tasks, n, int(cfg.data.seed), progress=cfg.progress)
+    return dataset_for_training(root, cfg.train, int(cfg.seed), demos_per_task=n)
 
 
 def make_model(cfg: DictConfig, dataset, out: Path):
-    model_cfg = NSactorConfig.preset(cfg.model.preset, predictor=cfg.model.predictor, cameras=tuple(cfg.data.cameras))
+    model_cfg = model_config(cfg.model, cfg.data.cameras)
     tokenizer, tok_info = make_tokenizer(cfg.tokenizer, model_cfg, dataset, out, int(cfg.seed), progress=cfg.progress)
     actor, loss = build_agent(model_cfg, dataset.semantic_labels, tokenizer)
     return model_cfg, actor, loss, tok_info
 
 
-def learning_rate(train_cfg: DictConfig, step: int) -> float:
-    """Linear warm-up, then constant or cosine decay to zero (a function of the step, so resuming needs no state)."""
-    base, warm, total = float(train_cfg.lr), int(train_cfg.warmup_steps), int(train_cfg.steps)
-    scale = min(1.0, (step + 1) / warm) if warm > 0 else 1.0
-    if train_cfg.lr_schedule == "cosine":
-        scale *= 0.5 * (1.0 + math.cos(math.pi * min(step, total) / max(total, 1)))
-    elif train_cfg.lr_schedule != "constant":
-        raise ValueError(f"train.lr_schedule must be 'constant' or 'cosine', got {train_cfg.lr_schedule!r}")
-    return base * scale
-
-
 def make_optimizer(train_cfg: DictConfig, loss):
-    return make_lamb(loss, lr=float(train_cfg.lr), weight_decay=float(train_cfg.weight_decay))
+    return make_lamb(loss, lr=float(train_cfg.lr), weight_decay=float(train_cfg.weight_decay),
+                     name=str(train_cfg.optimizer))
 
 
 def evaluate(checkpoint: Path, cfg: DictConfig, tasks: list[str], episodes: int, out: Path | None, rerun: str):
@@ -103,12 +96,11 @@ def main(cfg: DictConfig) -> None:
     model_cfg, actor, loss, tok_info = make_model(cfg, dataset, out)
     timings["tokenizer_s"] = time.perf_counter() - t_start - timings["data_s"]
     optimizer = make_optimizer(cfg.train, loss)
-    table = lang_table(dataset.instructions, language_encoder())
     generator = dataset.buffer._sampler.generator if hasattr(dataset.buffer._sampler, "generator") else None
 
     step, metrics = 0, {"history": [], "train": {}}
     if cfg.resume and last.exists():
-        ckpt = load_checkpoint(last)
+        ckpt = load_training_checkpoint(last)
         loss.load_state_dict(ckpt["loss_state"])
         optimizer.load_state_dict(ckpt["optimizer"])
         step, metrics = int(ckpt["step"]), ckpt["metrics"]
@@ -132,20 +124,14 @@ def main(cfg: DictConfig) -> None:
     loss.train()
     t_train = time.perf_counter()
     bar = tqdm(total=int(cfg.train.steps), initial=step, desc="train", disable=not cfg.progress)
-    while step < int(cfg.train.steps):
-        for group in optimizer.param_groups:
-            group["lr"] = learning_rate(cfg.train, step)
-        batch = attach_language(dataset.sample(), table)
-        losses = loss(batch)
-        total = NSactorLoss.total(losses)
-        optimizer.zero_grad(set_to_none=True)
-        total.backward()
-        optimizer.step()
+    steps = int(cfg.train.steps)
+    while step < steps:
+        total, losses = train_step(loss, optimizer, dataset.sample(), learning_rate(cfg.train, step, step / steps))
         step += 1
         bar.update(1)
         if step % int(cfg.train.log_every) == 0 or step == int(cfg.train.steps):
-            scalars = {k: float(v.detach()) for k, v in losses.items()} | {"loss": float(total.detach()),
-                                                                  "lr": optimizer.param_groups[0]["lr"]}
+            scalars = {k: float(v) for k, v in losses.items()} | {"loss": float(total),
+                                                                "lr": optimizer.param_groups[0]["lr"]}
             metrics["train"] = scalars
             bar.set_postfix(loss=f"{scalars['loss']:.3f}", acc_trans=f"{scalars['acc_trans']:.2f}")
             if logger is not None:

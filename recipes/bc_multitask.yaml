@@ -27,14 +27,16 @@ tokenizer:                    # -> nsactor.agents.training.make_tokenizer
   lr: 1.0e-3
   max_maps: 2048
 
-model:                        # -> nsactor.agents.nsactor.NSactorConfig.preset
+model:                        # -> nsactor.agents.training.model_config
   preset: cpu                 # cpu | paper
   predictor: var              # var (NSactor) | none (ablation)
+  overrides: {}               # nested NSactorConfig fields, e.g. +model.overrides.fine.half_size=0.2
 
 train:                        # -> the training loop
   steps: 2500
   batch_size: 8
-  lr: 2.0e-3                  # LAMB; PerAct/GNFactor use 5e-4 for 100k-600k steps, a CPU budget needs a larger step
+  optimizer: lamb             # lamb (PerAct, GNFactor, the paper) | adamw
+  lr: 1.0e-2                  # LAMB's lr is a relative step per layer; PerAct's 5e-4 is for 600k steps
   lr_schedule: cosine         # constant (PerAct) | cosine
   warmup_steps: 100
   weight_decay: 1.0e-6        # PerAct / GNFactor

@@ -8,8 +8,7 @@ from nsactor.agents.nsactor import (
     GreedyAction,
     NSactorConfig,
     NSactorLoss,
-    attach_language,
-    lang_table,
+    NSactorNet,
     make_actor,
     make_loss,
     make_optimizer,
@@ -19,7 +18,8 @@ from nsactor.envs import keys as K
 from nsactor.envs import make_env
 from nsactor.envs.collection import CollectionConfig, collect_demos
 from nsactor.envs.dataset import ROT_BINS, load_demos
-from nsactor.envs.geometry import point_to_voxel_index, quat_to_discrete_euler
+from nsactor.envs.geometry import quat_to_discrete_euler
+from nsactor.modules.q_heads import flat_to_index
 from nsactor.modules.teachers import MiniLMLanguageEncoder, SemanticLabelTeacher
 from tensordict import TensorDict
 from torchrl.collectors import Collector
@@ -42,7 +42,7 @@ def demos(tmp_path_factory):
 
 def _batch(demos, encoder, n=4, seed=0, keyframes_only=True):
     ds = load_demos(demos, batch_size=n, seed=seed, keyframes_only=keyframes_only)
-    return attach_language(ds.sample(), lang_table(ds.instructions, encoder)), ds
+    return ds.sample(), ds
 
 
 def _agent(encoder, ds, **overrides):
@@ -80,6 +80,7 @@ def test_action_loss_alone_reaches_transformer_encoder_and_heads(demos, encoder)
     # the expander starts at zero (v_ns = 0), so the transformer gets its first gradient through it once the
     # expander's output weights are non-zero; check both facts
     assert grad_norm(net.encoder) > 0 and grad_norm(net.heads) > 0 and grad_norm(net.expander) > 0
+    assert grad_norm(net.fine_encoder) > 0 and grad_norm(net.cond) > 0
     for p in net.parameters():
         p.grad = None
     with torch.no_grad():
@@ -91,17 +92,22 @@ def test_action_loss_alone_reaches_transformer_encoder_and_heads(demos, encoder)
     assert all(p.grad is None for p in net.tokenizer.parameters())  # frozen
 
 
+def _voxels(actor, batch):
+    td = actor.prepare(batch.copy())
+    return td, actor.net.voxelizer(td[A.POINT_CLOUD], td[A.POINT_COLORS])
+
+
 def test_observation_drives_the_next_scale_branch(demos, encoder):
     batch, ds = _batch(demos, encoder, n=2)
     _, actor, _ = _agent(encoder, ds)
     net = actor.net
     with torch.no_grad():
         net.expander.expand.weight.normal_(0, 0.1)
-        td = actor.prepare(batch.copy())
-        v = net.encoder(td[A.VOXELS])
-        vns_a = net.next_scale_refine(v, td[A.VOXELS], td[A.LANG_EMBEDDING])[0]
-        vox_b = td[A.VOXELS].flip(2)  # a different observation (mirrored scene)
-        vns_b = net.next_scale_refine(net.encoder(vox_b), vox_b, td[A.LANG_EMBEDDING])[0]
+        td, vox = _voxels(actor, batch)
+        cond = torch.zeros(2, net.cfg.cond_dim)
+        vns_a = net.next_scale_refine(net.encoder(vox, cond), vox, td[A.LANG_EMBEDDING])[0]
+        vox_b = vox.flip(2)  # a different observation (mirrored scene)
+        vns_b = net.next_scale_refine(net.encoder(vox_b, cond), vox_b, td[A.LANG_EMBEDDING])[0]
     assert (vns_a - vns_b).abs().max() > 1e-4
 
 
@@ -113,29 +119,74 @@ def test_kv_cached_inference_equals_teacher_forced(demos, encoder):
     with torch.no_grad():
         net.expander.expand.weight.normal_(0, 0.1)
         td = actor.prepare(batch.copy())
-        a = net(td[A.VOXELS], td[A.LANG_EMBEDDING], td[K.PROPRIO], cached=False)
-        b = net(td[A.VOXELS], td[A.LANG_EMBEDDING], td[K.PROPRIO], cached=True)
-    for x, y in zip(a[:4], b[:4], strict=True):
-        assert (x - y).abs().max() <= 1e-4
+        args = (td[A.POINT_CLOUD], td[A.POINT_COLORS], td[A.LANG_EMBEDDING], td[K.PROPRIO])
+        net.use_kv_cache = False
+        a = net(*args)
+        net.use_kv_cache = True
+        b = net(*args)
+    for x, y in zip(a, b, strict=True):
+        if x.is_floating_point():
+            assert (x - y).abs().max() <= 1e-4
 
 
 def test_greedy_action_round_trips_the_labels(demos, encoder):
+    """One-hot Q volumes at the label voxels (coarse and fine) give back the label action to within a fine voxel."""
     batch, ds = _batch(demos, encoder, n=8)
     cfg = NSactorConfig.cpu()
-    D = cfg.grid_size
-    idx = translation_index(batch[K.ACTION, K.POSITION], cfg.bounds, D)
+    D, d, h = cfg.grid_size, cfg.fine.grid_size, cfg.fine.half_size
+    pos = batch[K.ACTION, K.POSITION]
+    coarse = translation_index(pos, cfg.bounds, D)
+    box = torch.cat([pos - h + 0.003, pos + h + 0.003], -1)  # the label sits off-centre in its cube
+    fine = NSactorNet.voxel_of(pos, box, d)
     q = TensorDict({
-        A.Q_TRANS: torch.nn.functional.one_hot(idx, D**3).float().reshape(-1, D, D, D),
+        A.Q_TRANS: torch.nn.functional.one_hot(coarse, D**3).float().reshape(-1, D, D, D),
+        A.Q_TRANS_FINE: torch.nn.functional.one_hot(fine, d**3).float().reshape(-1, d, d, d),
+        A.FINE_BOX: box,
         A.Q_ROT: torch.nn.functional.one_hot(batch[K.ACTION, ROT_BINS], 72).float(),
         A.Q_OPEN: torch.nn.functional.one_hot(batch[K.ACTION, K.GRIPPER_OPEN].reshape(-1), 2).float(),
         A.Q_COLLIDE: torch.nn.functional.one_hot(batch[K.ACTION, K.IGNORE_COLLISIONS].reshape(-1), 2).float(),
     }, batch_size=[8])
     act = GreedyAction(cfg)(q)[K.ACTION]
-    torch.testing.assert_close(torch.from_numpy(point_to_voxel_index(act[K.POSITION], cfg.bounds, D)),
-                               torch.from_numpy(point_to_voxel_index(batch[K.ACTION, K.POSITION], cfg.bounds, D)))
+    half_voxel = h / d
+    assert (act[K.POSITION] - pos).abs().max() <= half_voxel + 1e-6
     assert torch.equal(torch.from_numpy(quat_to_discrete_euler(act[K.QUATERNION].numpy())), batch[K.ACTION, ROT_BINS])
     assert torch.equal(act[K.GRIPPER_OPEN], batch[K.ACTION, K.GRIPPER_OPEN])
     assert torch.equal(act[K.IGNORE_COLLISIONS], batch[K.ACTION, K.IGNORE_COLLISIONS])
+
+
+def test_fine_cube_follows_the_label_in_training_and_the_argmax_at_inference(demos, encoder):
+    batch, ds = _batch(demos, encoder, n=4)
+    cfg, actor, loss = _agent(encoder, ds)
+    pos = batch[K.ACTION, K.POSITION]
+    td = batch.copy()
+    td.set(A.TARGET_POSITION, pos)
+    out = actor.q_network(td)  # training mode: the cube holds the label, within the jitter of its coarse voxel
+    box = out[A.FINE_BOX]
+    centre = (box[:, :3] + box[:, 3:]) / 2
+    coarse_half = (torch.tensor(cfg.bounds[3:]) - torch.tensor(cfg.bounds[:3])) / cfg.grid_size / 2
+    assert ((centre - pos).abs() <= coarse_half + cfg.fine.jitter + 1e-5).all()
+    actor.eval()
+    with torch.no_grad():
+        q = actor.q_network(batch.copy())  # inference: around the coarse argmax
+    D = cfg.grid_size
+    idx = flat_to_index(q[A.Q_TRANS].reshape(4, -1).argmax(-1), D).float()
+    lo, hi = torch.tensor(cfg.bounds[:3]), torch.tensor(cfg.bounds[3:])
+    expected = lo + (idx + 0.5) * (hi - lo) / D
+    torch.testing.assert_close((q[A.FINE_BOX][:, :3] + q[A.FINE_BOX][:, 3:]) / 2, expected)
+
+
+def test_plain_load_demos_batches_feed_the_loss_and_missing_keys_are_named(demos, encoder):
+    ds = load_demos(demos, batch_size=4)
+    batch = ds.sample()  # carries the instruction text: no manual language attachment needed
+    _, _, loss = _agent(encoder, ds)
+    out = loss(batch)
+    assert torch.isfinite(out[A.LOSS_TRANS])
+    with pytest.raises(KeyError, match="instruction"):
+        loss(batch.exclude(K.INSTRUCTION))
+    with pytest.raises(KeyError, match="rot_bins"):
+        loss(batch.exclude((K.ACTION, ROT_BINS)))
+    with pytest.raises(KeyError, match="depth"):
+        loss(batch.exclude((K.CAMERAS, "front", K.DEPTH)))
 
 
 def test_actor_runs_inside_a_torchrl_collector(encoder):
@@ -153,7 +204,8 @@ def test_actor_runs_inside_a_torchrl_collector(encoder):
 
 @pytest.mark.parametrize("predictor", ["var", "none"])
 def test_cpu_preset_overfits_eight_transitions(demos, encoder, predictor):
-    """The "it really learns" check: 100% action accuracy on 8 fixed transitions within 300 steps."""
+    """The "it really learns" check: 100% action accuracy on 8 fixed transitions within 300 steps, every head and
+    both translation levels (teacher-forced accuracies of the loss)."""
     batch, ds = _batch(demos, encoder, n=8, seed=3)
     _, _, loss = _agent(encoder, ds, predictor=predictor)
     opt = make_optimizer(loss, lr=1e-3)
@@ -163,7 +215,7 @@ def test_cpu_preset_overfits_eight_transitions(demos, encoder, predictor):
         opt.zero_grad()
         NSactorLoss.total(out).backward()
         opt.step()
-        accs = [float(out[k]) for k in ("acc_trans", "acc_rot", "acc_open", "acc_collide")]
+        accs = [float(out[k]) for k in ("acc_trans", "acc_trans_fine", "acc_rot", "acc_open", "acc_collide")]
         if all(a == 1.0 for a in accs):
             hit = step
             break

@@ -1,0 +1,67 @@
+# python recipes/probe.py tasks=[slide_block_to_color_target] minutes=2 seed=4 out=probe.json
+# A learning-speed probe: train a model config for a wall-clock budget, then measure per-head accuracy on held-out
+# demos and closed-loop success on the training demos' own scenes and on held-out seeds. Every design change is
+# measured with it before it is kept (docs/experiments.md). Model settings: +model.overrides.<field>=<value>, nested
+# like NSactorConfig (e.g. +model.overrides.fine.half_size=0.2, +model.overrides.heads.pool=max).
+tasks: [slide_block_to_color_target]  # a list, 'train' (the ten paper tasks) or 'all'
+minutes: 2                    # wall-clock budget of the training loop (demo collection and evaluation excluded)
+seed: 0                       # training seed (model init, sampling, augmentation)
+out: probe.json               # the result JSON; the checkpoint goes beside it (<out stem>.pt)
+demos_per_task: 10            # training demos per task (the first ones of the demo seed, as bc_multitask's)
+val_demos: 3                  # held-out demos per task (the next indices), for the accuracies in "val"
+threads: 2
+progress: true
+
+data:                         # -> nsactor.agents.training.make_dataset (the same folder as bc_multitask's)
+  dir: null
+  root: data
+  seed: 0
+  workers: 2
+  cameras: [front]
+  image_size: 128
+  nerf_views: 19
+  nerf_image_size: 64
+  augment_every: 10
+
+tokenizer:                    # -> nsactor.agents.training.make_tokenizer (predictor=var only)
+  checkpoint: null            # default: <out stem>.tokenizer.pt, pretrained on the training demos if missing
+  var_checkpoint: null
+  pretrain_steps: 300
+  batch_size: 32
+  lr: 1.0e-3
+  max_maps: 2048
+
+model:
+  preset: cpu
+  predictor: var
+  overrides: {}               # nested NSactorConfig fields
+
+train:
+  batch_size: 8
+  optimizer: lamb             # lamb (PerAct, GNFactor, the paper) | adamw
+  lr: 2.0e-3
+  lr_schedule: cosine         # over the wall-clock budget
+  warmup_steps: 100
+  weight_decay: 1.0e-6
+  task_uniform: true
+  se3_augmentation: true
+  use_augmentation_frames: true
+  log_every: 100
+
+eval:
+  train_scenes: true          # closed loop on the training demos' own scenes (seed = data.seed)
+  heldout_episodes: 10        # per task, on held-out seeds
+  heldout_seed: 1000
+  workers: 2
+  max_keyframes: 25
+
+hydra:
+  run:
+    dir: .
+  output_subdir: null
+  job:
+    chdir: false
+defaults:
+  - _self_
+  - override hydra/job_logging: none
+  - override hydra/hydra_logging: none
