@@ -10,6 +10,7 @@ LANG_EMBEDDING = "lang_embedding"  # float32 [L], sentence embedding of the inst
 POINT_CLOUD = "point_cloud"        # float32 [N, 3], world points of the policy cameras (N = sum of H*W)
 POINT_COLORS = "point_colors"      # float32 [N, 3], their colours in [0, 1]
 TARGET_POSITION = "target_position"  # float32 [3], training only: the label position as teacher-forcing input
+CURRENT_ROT_BINS = "current_rot_bins"  # int64 [3], PerAct bins of the gripper's current orientation (from ee_pose)
 
 # --- model outputs -----------------------------------------------------------------------
 Q_TRANS = "q_trans"                # float32 [D, D, D], translation Q over the (coarse) voxel grid

@@ -45,7 +45,7 @@ import torch
 import torch.nn.functional as F
 from nsactor.envs import keys as K
 from nsactor.envs.dataset import NERF_VALID, ROT_BINS
-from nsactor.envs.geometry import discrete_euler_to_quat
+from nsactor.envs.geometry import discrete_euler_to_quat, quat_to_discrete_euler
 from nsactor.modules.condenser import CondenserConfig, DimensionCondenser, DimensionExpander, birds_eye_view
 from nsactor.modules.conventions import NUM_ROTATION_BINS, ROTATION_RESOLUTION_DEG, SCENE_BOUNDS
 from nsactor.modules.feature_field import FeatureField, FeatureFieldConfig, gather_pixels, sample_rays
@@ -85,12 +85,20 @@ class FineLevelConfig:
             many metres per axis, so the fine level sees its target off-centre as it will when the coarse argmax is
             off (teacher forcing alone would teach it that the target sits at the centre).
         context: the fine level's FiLM condition also gets the coarse field's global max-pooled features.
+        coarse_features: the fine encoder's input also gets, at every fine voxel, the coarse field's features and
+            coarse translation Q of the coarse voxel containing it (``C + 1`` channels, gathered, so their gradient
+            is a cheap scatter-add): the fine level starts from what the coarse level found instead of localizing
+            the target again from raw voxels.
+        pyramid_to_heads: the heads also read the fine encoder's decoder features at 1/4 and 1/2 resolution at the
+            chosen voxel (more channels and context than the full-resolution output).
     """
 
     grid_size: int = 0
     half_size: float = 0.16
     jitter: float = 0.04
     context: bool = True
+    coarse_features: bool = True
+    pyramid_to_heads: bool = False
 
     def __post_init__(self):
         if not isinstance(self.grid_size, int) or self.grid_size < 0 or self.grid_size == 1:
@@ -124,6 +132,9 @@ class NSactorConfig:
         field: feature-field settings other than the sizes above.
         token_temperature: softmax temperature of the soft token embeddings.
         lambda_token: weight of the auxiliary VAR cross-entropy.
+        recon_items: render the reconstruction loss for at most this many items of each batch (0: all). The batch
+            is a random draw, so its first items are a random subset; the loss is an auxiliary regularizer and its
+            rendering was a sixth of a CPU training step (``docs/experiments.md``).
         trans_label_sigma, rot_label_sigma: standard deviation (voxels / bins) of Gaussian-smoothed targets for the
             translation and rotation cross-entropies (RVT-style heatmap targets); 0 keeps PerAct's one-hot targets.
         cameras: policy cameras fused into the point cloud (GNFactor/NSactor: front only).
@@ -148,6 +159,7 @@ class NSactorConfig:
     field: FeatureFieldConfig = field(default_factory=FeatureFieldConfig.paper)
     token_temperature: float = 1.0
     lambda_token: float = 0.1
+    recon_items: int = 0
     trans_label_sigma: float = 0.0  # voxels; 0 = PerAct's one-hot translation target
     rot_label_sigma: float = 0.0  # bins; 0 = one-hot rotation targets
     cameras: tuple[str, ...] = ("front",)
@@ -166,6 +178,8 @@ class NSactorConfig:
             raise ValueError(f"transformer.cond_dim ({t.cond_dim}) must equal lang_dim ({self.lang_dim})")
         if self.token_temperature <= 0:
             raise ValueError(f"token_temperature must be > 0, got {self.token_temperature}")
+        if not isinstance(self.recon_items, int) or self.recon_items < 0:
+            raise ValueError(f"recon_items must be an int >= 0, got {self.recon_items!r}")
         if not isinstance(self.cond_dim, int) or self.cond_dim < 0:
             raise ValueError(f"cond_dim must be an int >= 0, got {self.cond_dim!r}")
         self.cameras = tuple(self.cameras)
@@ -173,7 +187,10 @@ class NSactorConfig:
         self.bounds = tuple(self.bounds)
         levels = (self.grid_size,) + ((self.fine.grid_size,) if self.fine.grid_size else ())
         # the heads' sizes are the model's, whatever a config file says
-        self.heads = replace(self.heads, in_channels=self.feature_channels, grid_sizes=levels, lang_dim=self.lang_dim)
+        pyramid = (self.unet_channels[2], self.unet_channels[1]) if self.fine.grid_size and self.fine.pyramid_to_heads \
+            else ()
+        self.heads = replace(self.heads, in_channels=self.feature_channels, grid_sizes=levels, lang_dim=self.lang_dim,
+                             pyramid_channels=pyramid)
         VoxelizerConfig(grid_size=self.grid_size, bounds=self.bounds, features=self.voxel_features)  # validates
 
     @property
@@ -193,19 +210,24 @@ class NSactorConfig:
     def cpu(cls, **overrides) -> NSactorConfig:
         """Sized for a 2-core CPU (``docs/experiments.md`` measures every choice): a coarse-to-fine translation
         cascade of two 16^3 levels (6.25 cm coarse voxels; a 0.32 m fine cube of 2 cm voxels around the coarse
-        choice), C = 16, FiLM-conditioned encoders, heads reading the fine features at the chosen voxel, and a
-        16x16 condensed map with a 4-scale tokenizer (85 tokens)."""
+        choice), C = 16, FiLM-conditioned encoders, heads reading the fine features at the chosen voxel and the
+        gripper's current rotation, a 16x16 condensed map with a 4-scale tokenizer (85 tokens), and the rendering
+        loss off (``field.lambda_recon = 0``)."""
         # the bird's-eye map has the coarse grid's 16x16 cells (a 32x32 map cost 34 ms more per step, measured)
         vq = VQVAEConfig(vocab_size=256, z_channels=16, ch=16, ch_mult=(1, 2), num_res_blocks=1,
                          patch_nums=(1, 2, 4, 8), image_size=16, norm_groups=8, using_sa=False, using_mid_sa=True)
         tr = NextScaleTransformerConfig(depth=2, width=64, num_heads=2, cond_dim=384, vocab_size=256, z_channels=16,
                                         patch_nums=(1, 2, 4, 8))
         # 32 rays per item: the rendering loss cost 50 ms per step with 64, 14 ms with 32 (measured)
+        # lambda_recon 0: at this budget the rendering loss cost steps and success (37/27% vs 50/40% on three
+        # tasks in 10 min, docs/experiments.md M1, N1); the field stays built and
+        # `+model.overrides.field.lambda_recon=0.01` (GNFactor's weight) turns it back on
         fld = FeatureFieldConfig.cpu(in_channels=16, d_feat=384, rays_per_step=32, n_coarse=16, n_importance=4,
-                                     n_depth_guided=4)
+                                     n_depth_guided=4, lambda_recon=0.0)
         base = cls(grid_size=16, feature_channels=16, unet_channels=(8, 16, 32, 64), voxel_features="local",
                    cond_dim=128, fine=FineLevelConfig(grid_size=16, half_size=0.16, jitter=0.04), map_size=16,
-                   vqvae=vq, transformer=tr, heads=QHeadsConfig(hidden=256, trans_hidden=16, pool="local"),
+                   vqvae=vq, transformer=tr, heads=QHeadsConfig(hidden=256, trans_hidden=16, pool="local",
+                                                                 current_rotation=True),
                    condenser_hidden=32, condenser_reduced=2, field=fld)
         return replace(base, **overrides)
 
@@ -232,9 +254,12 @@ class NSactorConfig:
     def voxelizer_config(self, level: int = 0) -> VoxelizerConfig:
         return VoxelizerConfig(grid_size=self.levels[level], bounds=self.bounds, features=self.voxel_features)
 
-    def unet_config(self, cond_dim: int | None = None) -> UNet3DConfig:
-        return UNet3DConfig(in_channels=10, channels=self.unet_channels, out_channels=self.feature_channels,
-                            cond_dim=self.cond_dim if cond_dim is None else cond_dim)
+    def unet_config(self, in_channels: int = 10) -> UNet3DConfig:
+        return UNet3DConfig(in_channels=in_channels, channels=self.unet_channels, out_channels=self.feature_channels,
+                            cond_dim=self.cond_dim)
+
+    def fine_in_channels(self) -> int:
+        return 10 + (self.feature_channels + 1 if self.fine.coarse_features else 0)
 
     def condenser_config(self) -> CondenserConfig:
         groups = 8 if self.condenser_hidden % 8 == 0 else 1
@@ -287,8 +312,10 @@ class PrepareInputs(TensorDictModuleBase):
         self.language_encoder = language_encoder
         self.camera_keys = [(K.CAMERAS, c, f) for c in cfg.cameras for f in (K.RGB, K.DEPTH, K.INTRINSICS,
                                                                              K.EXTRINSICS)]
-        self.in_keys = self.camera_keys + [K.PROPRIO]
-        self.out_keys = [A.POINT_CLOUD, A.POINT_COLORS, A.LANG_EMBEDDING]
+        self.current_rotation = cfg.heads.current_rotation
+        self.in_keys = self.camera_keys + [K.PROPRIO] + ([K.EE_POSE] if self.current_rotation else [])
+        self.out_keys = [A.POINT_CLOUD, A.POINT_COLORS, A.LANG_EMBEDDING] + (
+            [A.CURRENT_ROT_BINS] if self.current_rotation else [])
 
     def point_cloud(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         """World points ``[B, N, 3]`` and colours in [0, 1] ``[B, N, 3]`` of the policy cameras."""
@@ -318,6 +345,11 @@ class PrepareInputs(TensorDictModuleBase):
             td.set(A.LANG_EMBEDDING, emb.to(pts.device))
         if K.PROPRIO not in td.keys():
             raise KeyError(f"NSactor needs {K.PROPRIO!r} (PerAct's low-dim state) in the input")
+        if self.current_rotation:
+            if K.EE_POSE not in td.keys():
+                raise KeyError(f"NSactor (heads.current_rotation) needs the gripper pose {K.EE_POSE!r} in the input")
+            quat = td.get(K.EE_POSE)[:, 3:].detach().cpu().double().numpy()
+            td.set(A.CURRENT_ROT_BINS, torch.from_numpy(quat_to_discrete_euler(quat)).to(pts.device))
         return td
 
 
@@ -345,7 +377,7 @@ class NSactorNet(nn.Module):
         self.encoder = UNet3D(cfg.unet_config())
         if cfg.fine.grid_size:
             self.fine_voxelizer = Voxelizer(cfg.voxelizer_config(1))
-            self.fine_encoder = UNet3D(cfg.unet_config())
+            self.fine_encoder = UNet3D(cfg.unet_config(cfg.fine_in_channels()))
             if cfg.fine.context and cfg.cond_dim:
                 self.fine_context = nn.Linear(cfg.feature_channels, cfg.cond_dim)
         self.heads = QHeads(cfg.heads)
@@ -418,6 +450,22 @@ class NSactorNet(nn.Module):
         h = self.cfg.fine.half_size
         return torch.cat([centre - h, centre + h], dim=-1)
 
+    def coarse_at_fine(self, coarse_BCDDD: torch.Tensor, box_B6: torch.Tensor) -> torch.Tensor:
+        """The coarse volume's values at the centres of the fine voxels (the coarse voxel containing each; outside
+        the scene the nearest one): ``[B, C, D, D, D]`` coarse -> ``[B, C, d, d, d]`` over each fine box."""
+        B, C, D = coarse_BCDDD.shape[0], coarse_BCDDD.shape[1], self.cfg.grid_size
+        d = self.cfg.fine.grid_size
+        lo, hi = box_B6[:, None, :3], box_B6[:, None, 3:]
+        ar = (torch.arange(d, device=box_B6.device, dtype=torch.float32) + 0.5) / d
+        unit = torch.stack(torch.meshgrid(ar, ar, ar, indexing="ij"), -1).reshape(1, -1, 3)  # [1, d^3, 3]
+        centres_BN3 = lo + unit * (hi - lo)
+        idx = torch.floor((centres_BN3 - self._lo) / ((self._hi - self._lo) / D)).long().clamp(0, D - 1)
+        flat_BN = index_to_flat(idx, D)
+        x_BNC = coarse_BCDDD.movedim(1, -1).reshape(B, -1, C)
+        out = torch.gather(x_BNC, 1, flat_BN[..., None].expand(-1, -1, C))  # [B, d^3, C]
+        # [B, d, d, d, C] in memory: channels_last_3d, what the encoder runs in
+        return out.view(B, d, d, d, C).permute(0, 4, 1, 2, 3)
+
     @staticmethod
     def voxel_of(position_B3: torch.Tensor, box_B6: torch.Tensor, d: int) -> torch.Tensor:
         """Flat index ``[B]`` of the voxel of ``position`` in a ``d^3`` grid over each box (clipped into it)."""
@@ -426,7 +474,7 @@ class NSactorNet(nn.Module):
         return index_to_flat(idx, d)
 
     def forward(self, points: torch.Tensor, colors: torch.Tensor, lang: torch.Tensor, proprio: torch.Tensor,
-                target_position: torch.Tensor | None = None):
+                target_position: torch.Tensor | None = None, current_rot_bins: torch.Tensor | None = None):
         cfg = self.cfg
         B = points.shape[0]
         cond = self.cond(torch.cat([lang, proprio], dim=-1)) if cfg.cond_dim else None
@@ -442,14 +490,23 @@ class NSactorNet(nn.Module):
         fields = [field_]
         scene_box = torch.cat([self._lo, self._hi]).expand(B, 6)
         box, q_last, d_last = scene_box, q_trans, cfg.grid_size
-        q_fine = None
+        q_fine, pyramid = None, None
         if cfg.fine.grid_size:
             box = self.fine_box(q_trans.detach(), target_position)
             fine_voxels = self.fine_voxelizer(points, colors, boxes_B6=box)
+            if cfg.fine.coarse_features:
+                # the coarse Q as a heat map in [0, 1] (1 at the coarse argmax), detached: raw logits grow without
+                # bound as the coarse cross-entropy falls and swamped the fine input (every head got worse, measured)
+                p = torch.softmax(q_trans.detach().reshape(B, -1), dim=-1)
+                heat = (p / p.amax(-1, keepdim=True)).view_as(q_trans).unsqueeze(1)
+                coarse = torch.cat([field_, heat], dim=1)
+                fine_voxels = torch.cat([fine_voxels, self.coarse_at_fine(coarse, box)], dim=1)
             cond_fine = cond
             if cond is not None and cfg.fine.context:
                 cond_fine = cond + self.fine_context(field_.amax(dim=(2, 3, 4)))
-            v_fine = self.fine_encoder(fine_voxels, cond_fine)
+            v_fine, decoder = self.fine_encoder(fine_voxels, cond_fine, return_decoder=True)
+            if cfg.fine.pyramid_to_heads:
+                pyramid = decoder
             q_fine = self.heads.translation(1, v_fine)
             fields.append(v_fine)
             q_last, d_last = q_fine, cfg.fine.grid_size
@@ -457,7 +514,7 @@ class NSactorNet(nn.Module):
             index = self.voxel_of(target_position, box, d_last)
         else:
             index = q_last.detach().reshape(B, -1).argmax(-1)
-        q_rot, q_open, q_collide = self.heads.actions(fields, index, lang, proprio)
+        q_rot, q_open, q_collide = self.heads.actions(fields, index, lang, proprio, pyramid, current_rot_bins)
         outs = [q_trans] + ([q_fine, box] if q_fine is not None else []) + [q_rot, q_open, q_collide, v, voxels]
         if logits is not None:
             outs += [logits, targets]
@@ -507,7 +564,7 @@ class NSactorActor(TensorDictSequential):
         self.cfg = cfg
         net = NSactorNet(cfg)
         net.use_kv_cache = cached_inference
-        in_keys = [A.POINT_CLOUD, A.POINT_COLORS, A.LANG_EMBEDDING, K.PROPRIO, A.TARGET_POSITION]
+        in_keys = [A.POINT_CLOUD, A.POINT_COLORS, A.LANG_EMBEDDING, K.PROPRIO, A.TARGET_POSITION, A.CURRENT_ROT_BINS]
         # strict=False: the teacher-forcing target is absent at inference and arrives as None
         qnet = TensorDictSequential(
             PrepareInputs(cfg, language_encoder),
@@ -536,7 +593,7 @@ class NSactorActor(TensorDictSequential):
         td = super().forward(td, *args, **kwargs)
         if not self.training:
             drop = [VOLUME, A.TOKEN_LOGITS, A.TOKEN_TARGETS, A.Q_ROT, A.Q_OPEN, A.Q_COLLIDE, A.LANG_EMBEDDING,
-                    A.POINT_CLOUD, A.POINT_COLORS]
+                    A.POINT_CLOUD, A.POINT_COLORS, A.CURRENT_ROT_BINS]
             if not self.record_visuals:
                 drop += [A.VOXELS, A.Q_TRANS, A.Q_TRANS_FINE, A.FINE_BOX]
             td = td.exclude(*drop)
@@ -615,6 +672,8 @@ class NSactorLoss(LossModule):
                                                                                                dtype=torch.bool)
         if not bool(valid.any()):  # e.g. a batch of demo-augmentation frames only
             return zero, {}
+        if self.cfg.recon_items:  # only the first recon_items rows that have extra views
+            valid = valid & (valid.cumsum(0) <= self.cfg.recon_items)
         nerf = td.get(K.NERF)[valid]
         rgb = nerf.get(K.RGB)
         _, _, H, W, _ = rgb.shape

@@ -73,8 +73,17 @@ def log_episode(rollout, path: str | Path, title: str, success: bool, instructio
             size = (b[3:] - b[:3]) / D
             rec.log("world/voxels", rr.Boxes3D(centers=centers, half_sizes=np.tile(size / 2, (len(occ), 1)),
                                               colors=colors))
-        if A.Q_TRANS in step.keys():
-            q = _np(step[A.Q_TRANS])
+        # translation Q of each level: the coarse grid over the scene, then the fine cube around the coarse choice
+        levels = [(A.Q_TRANS, bounds, "world/q_trans_top")]
+        if A.Q_TRANS_FINE in step.keys() and A.FINE_BOX in step.keys():
+            box = _np(step[A.FINE_BOX]).astype(np.float64)
+            rec.log("world/fine_box", rr.Boxes3D(centers=[(box[:3] + box[3:]) / 2],
+                                                 half_sizes=[(box[3:] - box[:3]) / 2], colors=[(255, 255, 0)]))
+            levels.append((A.Q_TRANS_FINE, box, "world/q_trans_fine_top"))
+        for key, level_bounds, entity in levels:
+            if key not in step.keys():
+                continue
+            q = _np(step[key])
             D = q.shape[-1]
             flat = q.reshape(-1)
             k = min(top_k, flat.size)
@@ -82,8 +91,7 @@ def log_episode(rollout, path: str | Path, title: str, success: bool, instructio
             idx = np.stack(np.unravel_index(top, q.shape), axis=-1)
             prob = np.exp(flat[top] - flat[top].max())
             heat = (np.stack([prob, 0.2 * np.ones_like(prob), 1 - prob], axis=-1) * 255).astype(np.uint8)
-            rec.log("world/q_trans_top", rr.Points3D(voxel_index_to_point(idx, bounds, D), colors=heat,
-                                                     radii=0.006))
+            rec.log(entity, rr.Points3D(voxel_index_to_point(idx, level_bounds, D), colors=heat, radii=0.006))
         act = step[K.ACTION]
         _log_gripper(rec, "world/gripper/predicted", act[K.POSITION], act[K.QUATERNION], (255, 160, 0))
         if K.EXPERT in step.keys() and bool(step[K.EXPERT, K.EXPERT_VALID]):

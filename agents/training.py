@@ -18,7 +18,7 @@ import torch
 from nsactor.envs import keys as K
 from nsactor.envs import registered_tasks
 from nsactor.envs.collection import CollectionConfig, collect_demos
-from nsactor.envs.dataset import INSTRUCTION_ID, DatasetError, load_demos, read_metadata
+from nsactor.envs.dataset import INSTRUCTION_ID, DatasetError, SE3AugmentationConfig, load_demos, read_metadata
 from nsactor.envs.geometry import quat_to_euler_xyz_deg
 from nsactor.modules.condenser import birds_eye_view
 from nsactor.modules.teachers import MiniLMLanguageEncoder, SemanticLabelTeacher
@@ -169,8 +169,11 @@ def load_policy(checkpoint: str, record_visuals: bool = False) -> NSactorActor:
 def dataset_for_training(root: Path, train_cfg: DictConfig, seed: int, demos_per_task: int | None = None):
     """The training split: the first ``demos_per_task`` demos of every task (a folder may hold more, e.g. the
     probe's held-out demos), task-uniform batches, SE(3) augmentation as configured."""
+    aug = None
+    if train_cfg.se3_augmentation:
+        aug = SE3AugmentationConfig(yaw_deg=float(train_cfg.get("se3_yaw_deg", 45.0)))
     return load_demos(root, batch_size=int(train_cfg.batch_size), task_uniform=bool(train_cfg.task_uniform),
-                      se3_augmentation=bool(train_cfg.se3_augmentation), seed=seed,
+                      se3_augmentation=aug, seed=seed,
                       keyframes_only=not bool(train_cfg.get("use_augmentation_frames", True)),
                       episodes=range(demos_per_task) if demos_per_task is not None else None)
 

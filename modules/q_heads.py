@@ -41,6 +41,13 @@ class QHeadsConfig:
         hidden: width of the rotation/gripper/collision MLP.
         pool: ``"max"`` (paper) or ``"local"`` (see the module docstring).
         spatial_pool: cells per side of the extra average-pooled features (0: none).
+        pyramid_channels: with ``pool="local"``, the channels of extra coarser feature volumes of the last level
+            (e.g. its encoder's decoder outputs at 1/4 and 1/2 resolution) whose features at the chosen voxel are also
+            read (empty: none).
+        current_rotation: the heads also read the gripper's current orientation (its PerAct bins, one-hot, into the
+            MLP, plus a learned per-axis gain on the current bin added to the rotation logits): most keyframes keep
+            the previous keyframe's orientation (a grasp, its lift, the place), which the model can then copy
+            instead of re-deriving it from the scene.
     """
 
     in_channels: int = 128
@@ -52,8 +59,11 @@ class QHeadsConfig:
     hidden: int = 256
     pool: str = "max"
     spatial_pool: int = 0
+    pyramid_channels: tuple[int, ...] = ()
+    current_rotation: bool = False
 
     def __post_init__(self):
+        self.pyramid_channels = tuple(self.pyramid_channels)
         self.grid_sizes = tuple(self.grid_sizes)
         for name in ("in_channels", "lang_dim", "num_rotation_bins", "trans_hidden", "hidden"):
             value = getattr(self, name)
@@ -123,7 +133,10 @@ class QHeads(nn.Module):
             for _ in cfg.grid_sizes
         )
         levels = len(cfg.grid_sizes)
-        n_in = levels * c + (c if cfg.pool == "local" else 0) + levels * c * cfg.spatial_pool**3
+        n_in = levels * c + (c + sum(cfg.pyramid_channels) if cfg.pool == "local" else 0)
+        n_in += levels * c * cfg.spatial_pool**3 + (3 * cfg.num_rotation_bins if cfg.current_rotation else 0)
+        if cfg.current_rotation:
+            self.copy_gain = nn.Parameter(torch.zeros(3, 1))
         self.lang_proj = nn.Linear(cfg.lang_dim, h)
         self.mlp = nn.Sequential(
             nn.Linear(n_in + h + cfg.proprio_dim, h),
@@ -146,9 +159,12 @@ class QHeads(nn.Module):
         return self.trans[level](x).squeeze(1)
 
     def actions(self, fields: list[torch.Tensor], index_B: torch.Tensor, lang_BL: torch.Tensor,
-                proprio_BP: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """``(q_rot [B, 3, R], q_open [B, 2], q_collide [B, 2])`` from every level's field (coarse first) and the
-        flat voxel index ``index_B`` chosen in the last level (the label's in training, the argmax at inference)."""
+                proprio_BP: torch.Tensor, pyramid: list[torch.Tensor] | None = None,
+                current_bins_B3: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(q_rot [B, 3, R], q_open [B, 2], q_collide [B, 2])`` from every level's field (coarse first), the
+        flat voxel index ``index_B`` chosen in the last level (the label's in training, the argmax at inference) and
+        the last level's coarser feature volumes ``pyramid`` (``cfg.pyramid_channels``) and, with
+        ``cfg.current_rotation``, the gripper's current rotation bins ``current_bins_B3``."""
         cfg = self.cfg
         if len(fields) != len(cfg.grid_sizes):
             raise ValueError(f"expected {len(cfg.grid_sizes)} level fields, got {len(fields)}")
@@ -162,11 +178,30 @@ class QHeads(nn.Module):
         pooled = [f.amax(dim=(2, 3, 4)) for f in fields]
         if cfg.pool == "local":
             pooled.append(local_features(fields[-1], index_B))
+            pyramid = list(pyramid or [])
+            if [p.shape[1] for p in pyramid] != list(cfg.pyramid_channels):
+                raise ValueError(f"expected pyramid volumes with {cfg.pyramid_channels} channels, got "
+                                 f"{[tuple(p.shape) for p in pyramid]}")
+            d = cfg.grid_sizes[-1]
+            full = flat_to_index(index_B.long(), d)
+            for vol in pyramid:  # the chosen voxel's cell in each coarser volume
+                s = vol.shape[-1]
+                pooled.append(local_features(vol, index_to_flat(torch.div(full * s, d, rounding_mode="floor"), s)))
         if cfg.spatial_pool:
             pooled += [F.adaptive_avg_pool3d(f, cfg.spatial_pool).reshape(B, -1) for f in fields]
-        out = self.mlp(torch.cat([*pooled, self.lang_proj(lang_BL), proprio_BP], dim=-1))
         r = cfg.num_rotation_bins
-        return out[:, : 3 * r].reshape(B, 3, r), out[:, 3 * r : 3 * r + 2], out[:, 3 * r + 2 :]
+        current = None
+        if cfg.current_rotation:
+            if current_bins_B3 is None or current_bins_B3.shape != (B, 3):
+                got = None if current_bins_B3 is None else tuple(current_bins_B3.shape)
+                raise ValueError(f"current_bins must be [{B}, 3], got {got}")
+            current = F.one_hot(current_bins_B3.long(), r).float()  # [B, 3, R]
+            pooled.append(current.reshape(B, -1))
+        out = self.mlp(torch.cat([*pooled, self.lang_proj(lang_BL), proprio_BP], dim=-1))
+        q_rot = out[:, : 3 * r].reshape(B, 3, r)
+        if current is not None:
+            q_rot = q_rot + self.copy_gain * current
+        return q_rot, out[:, 3 * r : 3 * r + 2], out[:, 3 * r + 2 :]
 
 
 def greedy_action(

@@ -159,7 +159,11 @@ class UNet3D(nn.Module):
             o += 2 * w
         return out
 
-    def forward(self, voxels_BCDHW: torch.Tensor, cond_BK: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, voxels_BCDHW: torch.Tensor, cond_BK: torch.Tensor | None = None,
+                return_decoder: bool = False):
+        """``[B, in, D, H, W] -> [B, out, D, H, W]``; with ``return_decoder`` also the decoder's two coarser outputs
+        ``[B, channels[2], D/4, ...]`` and ``[B, channels[1], D/2, ...]`` (wider and with more context per voxel than
+        the full-resolution output)."""
         if voxels_BCDHW.ndim != 5 or voxels_BCDHW.shape[1] != self.cfg.in_channels:
             raise ValueError(
                 f"expected voxels [B, {self.cfg.in_channels}, D, H, W], got shape {tuple(voxels_BCDHW.shape)}"
@@ -174,7 +178,7 @@ class UNet3D(nn.Module):
         f1 = self.down[1](self.down[0](f0, films[1]), films[2])  # c1 @ D/2   (50)
         f2 = self.down[3](self.down[2](f1, films[3]), films[4])  # c2 @ D/4   (25)
         x = self.down[5](self.down[4](f2, films[5]), films[6])  # c3 @ D/8   (13)
-        x = self.up2(x, f2, films[7])
-        x = self.up1(x, f1, films[8])
-        x = self.up0(x, f0, films[9])
-        return self.head(x)
+        d2 = self.up2(x, f2, films[7])
+        d1 = self.up1(d2, f1, films[8])
+        out = self.head(self.up0(d1, f0, films[9]))
+        return (out, [d2, d1]) if return_decoder else out

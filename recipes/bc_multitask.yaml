@@ -33,19 +33,19 @@ model:                        # -> nsactor.agents.training.model_config
   overrides: {}               # nested NSactorConfig fields, e.g. +model.overrides.fine.half_size=0.2
 
 train:                        # -> the training loop
-  steps: 2500
+  steps: 10000                # ~0.21 s per step on 2 cores: ~35 min, the recipe within 60 min (docs/design.md)
   batch_size: 8
   optimizer: lamb             # lamb (PerAct, GNFactor, the paper) | adamw
-  lr: 1.0e-2                  # LAMB's lr is a relative step per layer; PerAct's 5e-4 is for 600k steps
+  lr: 2.0e-2                  # LAMB: a relative step per layer (docs/experiments.md R1-B); PerAct 5e-4 is for 600k steps
   lr_schedule: cosine         # constant (PerAct) | cosine
   warmup_steps: 100
   weight_decay: 1.0e-6        # PerAct / GNFactor
   task_uniform: true
   se3_augmentation: true
-  use_augmentation_frames: true
-  checkpoint_every: 250
+  use_augmentation_frames: false  # PerAct demo-augmentation rows off: closed loop never sees them (experiments M1)
+  checkpoint_every: 500
   log_every: 25
-  eval_every: 1250            # intermediate evaluations (Table II best checkpoint); 0 = final only
+  eval_every: 5000            # intermediate evaluations (Table II best checkpoint); 0 = final only
   eval_episodes: 5            # episodes per task of the intermediate evaluations
 
 eval:                         # -> nsactor.envs.evaluation.evaluate_policy

@@ -39,13 +39,13 @@ model:
 train:
   batch_size: 8
   optimizer: lamb             # lamb (PerAct, GNFactor, the paper) | adamw
-  lr: 2.0e-3
+  lr: 2.0e-2                  # LAMB relative step (docs/experiments.md rows R1-B)
   lr_schedule: cosine         # over the wall-clock budget
   warmup_steps: 100
   weight_decay: 1.0e-6
   task_uniform: true
   se3_augmentation: true
-  use_augmentation_frames: true
+  use_augmentation_frames: false  # PerAct demo-augmentation rows off: closed loop never sees them (experiments M1)
   log_every: 100
 
 eval:

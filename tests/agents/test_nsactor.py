@@ -54,7 +54,9 @@ def _agent(encoder, ds, **overrides):
 
 def test_loss_returns_named_losses_and_does_not_mutate_its_input(demos, encoder):
     batch, ds = _batch(demos, encoder)
-    _, _, loss = _agent(encoder, ds)
+    _, actor, _ = _agent(encoder, ds)
+    # the cpu preset has the rendering loss off; GNFactor's weight turns it on
+    loss = make_loss(actor, SemanticLabelTeacher(ds.semantic_labels, encoder), lambda_recon=0.01)
     before = batch.clone()
     out = loss(batch)
     assert set(LOSS_KEYS) <= set(out.keys())
@@ -80,14 +82,17 @@ def test_action_loss_alone_reaches_transformer_encoder_and_heads(demos, encoder)
     # the expander starts at zero (v_ns = 0), so the transformer gets its first gradient through it once the
     # expander's output weights are non-zero; check both facts
     assert grad_norm(net.encoder) > 0 and grad_norm(net.heads) > 0 and grad_norm(net.expander) > 0
-    assert grad_norm(net.fine_encoder) > 0 and grad_norm(net.cond) > 0
+    assert grad_norm(net.fine_encoder) > 0
+    # likewise the FiLM layers start at zero (unconditioned encoders): the condition MLP gets gradients through them
+    # once they are non-zero
     for p in net.parameters():
         p.grad = None
     with torch.no_grad():
         net.expander.expand.weight.normal_(0, 0.1)
+        net.encoder.film.weight.normal_(0, 0.01)
     out = loss(batch)
     (out[A.LOSS_TRANS] + out[A.LOSS_ROT] + out[A.LOSS_OPEN] + out[A.LOSS_COLLIDE]).backward()
-    assert grad_norm(net.transformer) > 0
+    assert grad_norm(net.transformer) > 0 and grad_norm(net.cond) > 0
     assert grad_norm(net.condenser) > 0  # through the straight-through teacher input
     assert all(p.grad is None for p in net.tokenizer.parameters())  # frozen
 
@@ -120,10 +125,11 @@ def test_kv_cached_inference_equals_teacher_forced(demos, encoder):
         net.expander.expand.weight.normal_(0, 0.1)
         td = actor.prepare(batch.copy())
         args = (td[A.POINT_CLOUD], td[A.POINT_COLORS], td[A.LANG_EMBEDDING], td[K.PROPRIO])
+        kw = dict(current_rot_bins=td[A.CURRENT_ROT_BINS])
         net.use_kv_cache = False
-        a = net(*args)
+        a = net(*args, **kw)
         net.use_kv_cache = True
-        b = net(*args)
+        b = net(*args, **kw)
     for x, y in zip(a, b, strict=True):
         if x.is_floating_point():
             assert (x - y).abs().max() <= 1e-4
@@ -204,18 +210,20 @@ def test_actor_runs_inside_a_torchrl_collector(encoder):
 
 @pytest.mark.parametrize("predictor", ["var", "none"])
 def test_cpu_preset_overfits_eight_transitions(demos, encoder, predictor):
-    """The "it really learns" check: 100% action accuracy on 8 fixed transitions within 300 steps, every head and
-    both translation levels (teacher-forced accuracies of the loss)."""
+    """The "it really learns" check: 100% action accuracy on 8 fixed real demo rows within 300 steps (teacher-forced
+    accuracies of the loss): the coarse voxel, the rotation bins, gripper and collision exactly, the fine level within
+    one 2 cm voxel (its cube is re-jittered by up to 4 cm every step, so its label voxel moves; measured: exact
+    fine-voxel accuracy reaches 0.5-0.75 here)."""
     batch, ds = _batch(demos, encoder, n=8, seed=3)
     _, _, loss = _agent(encoder, ds, predictor=predictor)
-    opt = make_optimizer(loss, lr=1e-3)
+    opt = make_optimizer(loss, lr=2e-2)  # LAMB's trust-ratio step; the recipes' rate (docs/experiments.md)
     hit = None
     for step in range(300):
         out = loss(batch)
         opt.zero_grad()
         NSactorLoss.total(out).backward()
         opt.step()
-        accs = [float(out[k]) for k in ("acc_trans", "acc_trans_fine", "acc_rot", "acc_open", "acc_collide")]
+        accs = [float(out[k]) for k in ("acc_trans", "acc_trans_fine_1", "acc_rot", "acc_open", "acc_collide")]
         if all(a == 1.0 for a in accs):
             hit = step
             break

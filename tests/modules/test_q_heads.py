@@ -8,50 +8,70 @@ from nsactor.envs.geometry import (
     quat_to_discrete_euler,
     voxel_index_to_point,
 )
-from nsactor.modules.q_heads import QHeads, QHeadsConfig, greedy_action
+from nsactor.modules.q_heads import QHeads, QHeadsConfig, flat_to_index, greedy_action, index_to_flat, local_features
 
 
-def _heads(pool="max_attn", d=8, c=16):
+def _heads(pool="local", levels=(8, 6), c=16, **kw):
     torch.manual_seed(0)
-    return QHeads(QHeadsConfig(in_channels=c, grid_size=d, lang_dim=12, hidden=32, trans_hidden=8, pool=pool))
+    return QHeads(QHeadsConfig(in_channels=c, grid_sizes=levels, lang_dim=12, hidden=32, trans_hidden=8, pool=pool,
+                               **kw))
 
 
-@pytest.mark.parametrize("pool", ["max_attn", "max"])
+def _fields(levels=(8, 6), c=16, b=3, grad=False):
+    return [torch.randn(b, c, d, d, d, requires_grad=grad) for d in levels]
+
+
+@pytest.mark.parametrize("pool", ["local", "max"])
 def test_shapes_and_gradients(pool):
     heads = _heads(pool)
-    field = torch.randn(3, 16, 8, 8, 8, requires_grad=True)
+    fields = _fields(grad=True)
     lang, proprio = torch.randn(3, 12, requires_grad=True), torch.randn(3, 4)
-    q_trans, q_rot, q_open, q_collide = heads(field, lang, proprio)
-    assert q_trans.shape == (3, 8, 8, 8) and q_rot.shape == (3, 3, 72)
-    assert q_open.shape == (3, 2) and q_collide.shape == (3, 2)
-    (q_trans.logsumexp((1, 2, 3)).sum() + q_rot.sum() + q_open.sum() + q_collide.sum()).backward()
-    assert field.grad.abs().sum() > 0 and lang.grad.abs().sum() > 0
+    q_coarse, q_fine = heads.translation(0, fields[0]), heads.translation(1, fields[1])
+    assert q_coarse.shape == (3, 8, 8, 8) and q_fine.shape == (3, 6, 6, 6)
+    index = q_fine.reshape(3, -1).argmax(-1)
+    q_rot, q_open, q_collide = heads.actions(fields, index, lang, proprio)
+    assert q_rot.shape == (3, 3, 72) and q_open.shape == (3, 2) and q_collide.shape == (3, 2)
+    (q_coarse.logsumexp((1, 2, 3)).sum() + q_fine.logsumexp((1, 2, 3)).sum() + q_rot.sum() + q_open.sum()
+     + q_collide.sum()).backward()
+    assert all(f.grad.abs().sum() > 0 for f in fields) and lang.grad.abs().sum() > 0
     for name, p in heads.named_parameters():
-        if name.startswith("film.0."):
-            # Behind the zero-initialized FiLM output layer: no gradient until that layer moves.
-            continue
         assert p.grad is not None and p.grad.abs().sum() > 0, name
-    assert heads.film[-1].weight.grad.abs().sum() > 0
 
 
-def test_language_conditions_translation():
-    heads = _heads()
-    field = torch.randn(1, 16, 8, 8, 8).expand(2, -1, -1, -1, -1)
-    lang = torch.randn(2, 12)
-    q0 = heads(field, lang, torch.zeros(2, 4))[0]
-    torch.testing.assert_close(q0[0], q0[1])  # FiLM starts as the identity
+def test_local_features_mean_of_the_neighbourhood_inside_the_grid():
+    field = torch.arange(2 * 1 * 4 * 4 * 4, dtype=torch.float32).reshape(2, 1, 4, 4, 4)
+    index = torch.tensor([index_to_flat(torch.tensor([1, 2, 1]), 4), index_to_flat(torch.tensor([0, 0, 0]), 4)])
+    out = local_features(field, index)
+    np.testing.assert_allclose(out[0, 0].item(), field[0, 0, 0:3, 1:4, 0:3].mean().item(), rtol=1e-6)
+    # at a corner only the 8 neighbours inside the grid count
+    np.testing.assert_allclose(out[1, 0].item(), field[1, 0, 0:2, 0:2, 0:2].mean().item(), rtol=1e-6)
+    assert flat_to_index(index, 4).tolist() == [[1, 2, 1], [0, 0, 0]]
+
+
+def test_local_pool_reads_features_where_the_chosen_voxel_is():
+    heads = _heads("local", levels=(6,), c=8)
+    field = torch.zeros(1, 8, 6, 6, 6)
+    lang, proprio = torch.zeros(1, 12), torch.zeros(1, 4)
+    here, there = index_to_flat(torch.tensor([[1, 2, 3]]), 6), index_to_flat(torch.tensor([[4, 4, 4]]), 6)
+    spiked = field.clone()
+    spiked[0, :, 1, 2, 3] = 10.0
+    base_there = heads.actions([field], there, lang, proprio)[0]
+    # a spike far from the chosen voxel changes only the global max; near it, the local features too
+    d_far = (heads.actions([spiked], there, lang, proprio)[0] - base_there).abs().max()
+    d_near = (heads.actions([spiked], here, lang, proprio)[0] - heads.actions([field], here, lang, proprio)[0])
+    assert d_near.abs().max() > 1e-4 and not torch.allclose(d_near.abs().max(), d_far)
+
+
+def test_current_rotation_copy_gain():
+    heads = _heads("local", levels=(6,), c=8, current_rotation=True)
+    field, lang, proprio = torch.randn(2, 8, 6, 6, 6), torch.randn(2, 12), torch.randn(2, 4)
+    current = torch.tensor([[1, 2, 3], [70, 0, 36]])
     with torch.no_grad():
-        heads.film[-1].weight.normal_(0, 0.1)  # as after some training
-    q1 = heads(field, lang, torch.zeros(2, 4))[0]
-    assert (q1[0] - q1[1]).abs().max() > 1e-3
-
-
-@pytest.mark.slow  # ~7 s on 2 CPU cores (the 3x3x3 conv over 100^3 voxels at 128 -> 64 channels)
-def test_paper_size_forward():
-    heads = QHeads(QHeadsConfig(in_channels=128, grid_size=100, lang_dim=512)).eval()
-    with torch.no_grad():
-        q_trans, q_rot, _, _ = heads(torch.randn(1, 128, 100, 100, 100), torch.randn(1, 512), torch.randn(1, 4))
-    assert q_trans.shape == (1, 100, 100, 100) and q_rot.shape == (1, 3, 72)
+        heads.copy_gain.fill_(100.0)  # as after learning that most keyframes keep their orientation
+    q_rot = heads.actions([field], torch.zeros(2, dtype=torch.long), lang, proprio, current_bins_B3=current)[0]
+    assert q_rot.argmax(-1).tolist() == current.tolist()
+    with pytest.raises(ValueError, match="current_bins must be"):
+        heads.actions([field], torch.zeros(2, dtype=torch.long), lang, proprio)
 
 
 def test_greedy_action_and_geometry_round_trip():
@@ -87,29 +107,16 @@ def test_greedy_action_non_cubic_unravel():
 
 def test_bad_inputs():
     heads = _heads()
-    with pytest.raises(ValueError, match="field must be"):
-        heads(torch.zeros(1, 16, 8, 8, 7), torch.zeros(1, 12), torch.zeros(1, 4))
+    good = _fields(b=1)
+    with pytest.raises(ValueError, match="level 1 field must be"):
+        heads.translation(1, torch.zeros(1, 16, 6, 6, 5))
+    with pytest.raises(ValueError, match="expected 2 level fields"):
+        heads.actions(good[:1], torch.zeros(1, dtype=torch.long), torch.zeros(1, 12), torch.zeros(1, 4))
     with pytest.raises(ValueError, match="lang must be"):
-        heads(torch.zeros(1, 16, 8, 8, 8), torch.zeros(1, 11), torch.zeros(1, 4))
+        heads.actions(good, torch.zeros(1, dtype=torch.long), torch.zeros(1, 11), torch.zeros(1, 4))
     with pytest.raises(ValueError, match="proprio must be"):
-        heads(torch.zeros(1, 16, 8, 8, 8), torch.zeros(1, 12), torch.zeros(2, 4))
+        heads.actions(good, torch.zeros(1, dtype=torch.long), torch.zeros(1, 12), torch.zeros(2, 4))
     with pytest.raises(ValueError, match="pool"):
         QHeadsConfig(pool="mean")
-
-
-def test_attention_pooling_reads_features_where_translation_looks():
-    heads = _heads("max_attn", d=6, c=8)
-    field = torch.zeros(1, 8, 6, 6, 6)
-    with torch.no_grad():  # make q_trans peak at one voxel whatever the features
-        heads.trans[-1].bias.zero_()
-        heads.trans[-1].weight.zero_()
-    lang, proprio = torch.zeros(1, 12), torch.zeros(1, 4)
-    base = heads(field, lang, proprio)[1]
-    # With a flat q_trans the attention pool is the mean; a feature spike changes it (and the rotation).
-    spiked = field.clone()
-    spiked[0, :, 1, 2, 3] = 10.0
-    assert (heads(spiked, lang, proprio)[1] - base).abs().max() > 1e-4
-    # The rotation loss does not reach the translation head through the attention weights.
-    heads.zero_grad()
-    heads(torch.randn(1, 8, 6, 6, 6), lang, proprio)[1].sum().backward()
-    assert heads.trans[-1].weight.grad is None or heads.trans[-1].weight.grad.abs().sum() == 0
+    with pytest.raises(ValueError, match="grid_sizes"):
+        QHeadsConfig(grid_sizes=(1,))

@@ -55,7 +55,8 @@ def test_smoke_full_pipeline_with_reports_and_rerun(tmp_path, data_dir):
     assert len(rrds) == 2 + 4
     entities = rrd_entities(rrds[0])
     for e in ("/world/cameras/front/rgb", "/world/cameras/front/depth", "/world/points/front", "/world/voxels",
-              "/world/q_trans_top", "/world/gripper/predicted", "/world/gripper/expert", "/instruction", "/outcome"):
+              "/world/q_trans_top", "/world/q_trans_fine_top", "/world/fine_box", "/world/gripper/predicted",
+              "/world/gripper/expert", "/instruction", "/outcome"):
         assert e in entities, (e, sorted(entities))
 
 
