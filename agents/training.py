@@ -220,6 +220,11 @@ def train_step(loss: NSactorLoss, optimizer, batch, lr: float) -> tuple[torch.Te
         group["lr"] = lr
     losses = loss(batch)
     total = NSactorLoss.total(losses)
+    if not torch.isfinite(total):
+        # stop rather than train on NaNs for the rest of the run; resume=true continues from the last checkpoint
+        parts = {k: round(float(v), 3) for k, v in losses.items() if k.startswith("loss_")}
+        raise FloatingPointError(f"training diverged: total loss {float(total)} at lr {lr:g} ({parts}); lower "
+                                 f"train.lr (LAMB's relative step) and resume from the last checkpoint")
     optimizer.zero_grad(set_to_none=True)
     total.backward()
     optimizer.step()

@@ -36,7 +36,7 @@ train:                        # -> the training loop
   steps: 10000                # ~0.21 s per step on 2 cores: ~35 min, the recipe within 60 min (docs/design.md)
   batch_size: 8
   optimizer: lamb             # lamb (PerAct, GNFactor, the paper) | adamw
-  lr: 2.0e-2                  # LAMB: a relative step per layer (docs/experiments.md R1-B); PerAct 5e-4 is for 600k steps
+  lr: 5.0e-3                  # LAMB: a relative step per layer; 2e-2 (the probes' rate) diverged at step ~2000 of 10k
   lr_schedule: cosine         # constant (PerAct) | cosine
   warmup_steps: 100
   weight_decay: 1.0e-6        # PerAct / GNFactor
