@@ -65,7 +65,7 @@ VOLUME = "volume"  # [B, C, D, D, D] coarse encoder output v (read by the recons
 PREDICTORS = ("var", "none")
 LOSS_KEYS = (A.LOSS_TRANS, A.LOSS_ROT, A.LOSS_OPEN, A.LOSS_COLLIDE, A.LOSS_RECON, A.LOSS_TOKEN)
 # Version of the model's parameter layout and config schema inside checkpoints; bump when either changes.
-MODEL_SCHEMA_VERSION = 2
+MODEL_SCHEMA_VERSION = 3
 
 
 # ======================================================================================
@@ -89,8 +89,6 @@ class FineLevelConfig:
             coarse translation Q of the coarse voxel containing it (``C + 1`` channels, gathered, so their gradient
             is a cheap scatter-add): the fine level starts from what the coarse level found instead of localizing
             the target again from raw voxels.
-        pyramid_to_heads: the heads also read the fine encoder's decoder features at 1/4 and 1/2 resolution at the
-            chosen voxel (more channels and context than the full-resolution output).
     """
 
     grid_size: int = 0
@@ -98,7 +96,6 @@ class FineLevelConfig:
     jitter: float = 0.04
     context: bool = True
     coarse_features: bool = True
-    pyramid_to_heads: bool = False
 
     def __post_init__(self):
         if not isinstance(self.grid_size, int) or self.grid_size < 0 or self.grid_size == 1:
@@ -132,9 +129,6 @@ class NSactorConfig:
         field: feature-field settings other than the sizes above.
         token_temperature: softmax temperature of the soft token embeddings.
         lambda_token: weight of the auxiliary VAR cross-entropy.
-        recon_items: render the reconstruction loss for at most this many items of each batch (0: all). The batch
-            is a random draw, so its first items are a random subset; the loss is an auxiliary regularizer and its
-            rendering was a sixth of a CPU training step (``docs/experiments.md``).
         trans_label_sigma, rot_label_sigma: standard deviation (voxels / bins) of Gaussian-smoothed targets for the
             translation and rotation cross-entropies (RVT-style heatmap targets); 0 keeps PerAct's one-hot targets.
         cameras: policy cameras fused into the point cloud (GNFactor/NSactor: front only).
@@ -159,7 +153,6 @@ class NSactorConfig:
     field: FeatureFieldConfig = field(default_factory=FeatureFieldConfig.paper)
     token_temperature: float = 1.0
     lambda_token: float = 0.1
-    recon_items: int = 0
     trans_label_sigma: float = 0.0  # voxels; 0 = PerAct's one-hot translation target
     rot_label_sigma: float = 0.0  # bins; 0 = one-hot rotation targets
     cameras: tuple[str, ...] = ("front",)
@@ -178,8 +171,6 @@ class NSactorConfig:
             raise ValueError(f"transformer.cond_dim ({t.cond_dim}) must equal lang_dim ({self.lang_dim})")
         if self.token_temperature <= 0:
             raise ValueError(f"token_temperature must be > 0, got {self.token_temperature}")
-        if not isinstance(self.recon_items, int) or self.recon_items < 0:
-            raise ValueError(f"recon_items must be an int >= 0, got {self.recon_items!r}")
         if not isinstance(self.cond_dim, int) or self.cond_dim < 0:
             raise ValueError(f"cond_dim must be an int >= 0, got {self.cond_dim!r}")
         self.cameras = tuple(self.cameras)
@@ -187,10 +178,7 @@ class NSactorConfig:
         self.bounds = tuple(self.bounds)
         levels = (self.grid_size,) + ((self.fine.grid_size,) if self.fine.grid_size else ())
         # the heads' sizes are the model's, whatever a config file says
-        pyramid = (self.unet_channels[2], self.unet_channels[1]) if self.fine.grid_size and self.fine.pyramid_to_heads \
-            else ()
-        self.heads = replace(self.heads, in_channels=self.feature_channels, grid_sizes=levels, lang_dim=self.lang_dim,
-                             pyramid_channels=pyramid)
+        self.heads = replace(self.heads, in_channels=self.feature_channels, grid_sizes=levels, lang_dim=self.lang_dim)
         VoxelizerConfig(grid_size=self.grid_size, bounds=self.bounds, features=self.voxel_features)  # validates
 
     @property
@@ -459,8 +447,7 @@ class NSactorNet(nn.Module):
         ar = (torch.arange(d, device=box_B6.device, dtype=torch.float32) + 0.5) / d
         unit = torch.stack(torch.meshgrid(ar, ar, ar, indexing="ij"), -1).reshape(1, -1, 3)  # [1, d^3, 3]
         centres_BN3 = lo + unit * (hi - lo)
-        idx = torch.floor((centres_BN3 - self._lo) / ((self._hi - self._lo) / D)).long().clamp(0, D - 1)
-        flat_BN = index_to_flat(idx, D)
+        flat_BN = self.voxel_of(centres_BN3, torch.cat([self._lo, self._hi]).expand(B, 6), D)
         x_BNC = coarse_BCDDD.movedim(1, -1).reshape(B, -1, C)
         out = torch.gather(x_BNC, 1, flat_BN[..., None].expand(-1, -1, C))  # [B, d^3, C]
         # [B, d, d, d, C] in memory: channels_last_3d, what the encoder runs in
@@ -468,8 +455,10 @@ class NSactorNet(nn.Module):
 
     @staticmethod
     def voxel_of(position_B3: torch.Tensor, box_B6: torch.Tensor, d: int) -> torch.Tensor:
-        """Flat index ``[B]`` of the voxel of ``position`` in a ``d^3`` grid over each box (clipped into it)."""
-        lo, hi = box_B6[:, :3], box_B6[:, 3:]
+        """Flat index ``[B, ...]`` of the voxel of each ``position [B, ..., 3]`` in a ``d^3`` grid over each item's box
+        (clipped into it)."""
+        box = box_B6.view(box_B6.shape[0], *([1] * (position_B3.ndim - 2)), 6)
+        lo, hi = box[..., :3], box[..., 3:]
         idx = torch.floor((position_B3.float() - lo) / ((hi - lo) / d)).long().clamp(0, d - 1)
         return index_to_flat(idx, d)
 
@@ -490,7 +479,7 @@ class NSactorNet(nn.Module):
         fields = [field_]
         scene_box = torch.cat([self._lo, self._hi]).expand(B, 6)
         box, q_last, d_last = scene_box, q_trans, cfg.grid_size
-        q_fine, pyramid = None, None
+        q_fine = None
         if cfg.fine.grid_size:
             box = self.fine_box(q_trans.detach(), target_position)
             fine_voxels = self.fine_voxelizer(points, colors, boxes_B6=box)
@@ -504,9 +493,7 @@ class NSactorNet(nn.Module):
             cond_fine = cond
             if cond is not None and cfg.fine.context:
                 cond_fine = cond + self.fine_context(field_.amax(dim=(2, 3, 4)))
-            v_fine, decoder = self.fine_encoder(fine_voxels, cond_fine, return_decoder=True)
-            if cfg.fine.pyramid_to_heads:
-                pyramid = decoder
+            v_fine = self.fine_encoder(fine_voxels, cond_fine)
             q_fine = self.heads.translation(1, v_fine)
             fields.append(v_fine)
             q_last, d_last = q_fine, cfg.fine.grid_size
@@ -514,7 +501,7 @@ class NSactorNet(nn.Module):
             index = self.voxel_of(target_position, box, d_last)
         else:
             index = q_last.detach().reshape(B, -1).argmax(-1)
-        q_rot, q_open, q_collide = self.heads.actions(fields, index, lang, proprio, pyramid, current_rot_bins)
+        q_rot, q_open, q_collide = self.heads.actions(fields, index, lang, proprio, current_rot_bins)
         outs = [q_trans] + ([q_fine, box] if q_fine is not None else []) + [q_rot, q_open, q_collide, v, voxels]
         if logits is not None:
             outs += [logits, targets]
@@ -672,8 +659,6 @@ class NSactorLoss(LossModule):
                                                                                                dtype=torch.bool)
         if not bool(valid.any()):  # e.g. a batch of demo-augmentation frames only
             return zero, {}
-        if self.cfg.recon_items:  # only the first recon_items rows that have extra views
-            valid = valid & (valid.cumsum(0) <= self.cfg.recon_items)
         nerf = td.get(K.NERF)[valid]
         rgb = nerf.get(K.RGB)
         _, _, H, W, _ = rgb.shape

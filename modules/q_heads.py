@@ -41,9 +41,6 @@ class QHeadsConfig:
         hidden: width of the rotation/gripper/collision MLP.
         pool: ``"max"`` (paper) or ``"local"`` (see the module docstring).
         spatial_pool: cells per side of the extra average-pooled features (0: none).
-        pyramid_channels: with ``pool="local"``, the channels of extra coarser feature volumes of the last level
-            (e.g. its encoder's decoder outputs at 1/4 and 1/2 resolution) whose features at the chosen voxel are also
-            read (empty: none).
         current_rotation: the heads also read the gripper's current orientation (its PerAct bins, one-hot, into the
             MLP, plus a learned per-axis gain on the current bin added to the rotation logits): most keyframes keep
             the previous keyframe's orientation (a grasp, its lift, the place), which the model can then copy
@@ -59,11 +56,9 @@ class QHeadsConfig:
     hidden: int = 256
     pool: str = "max"
     spatial_pool: int = 0
-    pyramid_channels: tuple[int, ...] = ()
     current_rotation: bool = False
 
     def __post_init__(self):
-        self.pyramid_channels = tuple(self.pyramid_channels)
         self.grid_sizes = tuple(self.grid_sizes)
         for name in ("in_channels", "lang_dim", "num_rotation_bins", "trans_hidden", "hidden"):
             value = getattr(self, name)
@@ -133,7 +128,7 @@ class QHeads(nn.Module):
             for _ in cfg.grid_sizes
         )
         levels = len(cfg.grid_sizes)
-        n_in = levels * c + (c + sum(cfg.pyramid_channels) if cfg.pool == "local" else 0)
+        n_in = levels * c + (c if cfg.pool == "local" else 0)
         n_in += levels * c * cfg.spatial_pool**3 + (3 * cfg.num_rotation_bins if cfg.current_rotation else 0)
         if cfg.current_rotation:
             self.copy_gain = nn.Parameter(torch.zeros(3, 1))
@@ -159,12 +154,11 @@ class QHeads(nn.Module):
         return self.trans[level](x).squeeze(1)
 
     def actions(self, fields: list[torch.Tensor], index_B: torch.Tensor, lang_BL: torch.Tensor,
-                proprio_BP: torch.Tensor, pyramid: list[torch.Tensor] | None = None,
-                current_bins_B3: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                proprio_BP: torch.Tensor, current_bins_B3: torch.Tensor | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``(q_rot [B, 3, R], q_open [B, 2], q_collide [B, 2])`` from every level's field (coarse first), the
-        flat voxel index ``index_B`` chosen in the last level (the label's in training, the argmax at inference) and
-        the last level's coarser feature volumes ``pyramid`` (``cfg.pyramid_channels``) and, with
-        ``cfg.current_rotation``, the gripper's current rotation bins ``current_bins_B3``."""
+        flat voxel index ``index_B`` chosen in the last level (the label's in training, the argmax at inference) and,
+        with ``cfg.current_rotation``, the gripper's current rotation bins ``current_bins_B3``."""
         cfg = self.cfg
         if len(fields) != len(cfg.grid_sizes):
             raise ValueError(f"expected {len(cfg.grid_sizes)} level fields, got {len(fields)}")
@@ -178,15 +172,6 @@ class QHeads(nn.Module):
         pooled = [f.amax(dim=(2, 3, 4)) for f in fields]
         if cfg.pool == "local":
             pooled.append(local_features(fields[-1], index_B))
-            pyramid = list(pyramid or [])
-            if [p.shape[1] for p in pyramid] != list(cfg.pyramid_channels):
-                raise ValueError(f"expected pyramid volumes with {cfg.pyramid_channels} channels, got "
-                                 f"{[tuple(p.shape) for p in pyramid]}")
-            d = cfg.grid_sizes[-1]
-            full = flat_to_index(index_B.long(), d)
-            for vol in pyramid:  # the chosen voxel's cell in each coarser volume
-                s = vol.shape[-1]
-                pooled.append(local_features(vol, index_to_flat(torch.div(full * s, d, rounding_mode="floor"), s)))
         if cfg.spatial_pool:
             pooled += [F.adaptive_avg_pool3d(f, cfg.spatial_pool).reshape(B, -1) for f in fields]
         r = cfg.num_rotation_bins

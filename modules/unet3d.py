@@ -159,11 +159,8 @@ class UNet3D(nn.Module):
             o += 2 * w
         return out
 
-    def forward(self, voxels_BCDHW: torch.Tensor, cond_BK: torch.Tensor | None = None,
-                return_decoder: bool = False):
-        """``[B, in, D, H, W] -> [B, out, D, H, W]``; with ``return_decoder`` also the decoder's two coarser outputs
-        ``[B, channels[2], D/4, ...]`` and ``[B, channels[1], D/2, ...]`` (wider and with more context per voxel than
-        the full-resolution output)."""
+    def forward(self, voxels_BCDHW: torch.Tensor, cond_BK: torch.Tensor | None = None) -> torch.Tensor:
+        """``[B, in, D, H, W] -> [B, out, D, H, W]``."""
         if voxels_BCDHW.ndim != 5 or voxels_BCDHW.shape[1] != self.cfg.in_channels:
             raise ValueError(
                 f"expected voxels [B, {self.cfg.in_channels}, D, H, W], got shape {tuple(voxels_BCDHW.shape)}"
@@ -181,4 +178,4 @@ class UNet3D(nn.Module):
         d2 = self.up2(x, f2, films[7])
         d1 = self.up1(d2, f1, films[8])
         out = self.head(self.up0(d1, f0, films[9]))
-        return (out, [d2, d1]) if return_decoder else out
+        return out
