@@ -63,13 +63,18 @@ def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
-def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
-    """Load a checkpoint written by :func:`save_checkpoint` (``weights_only=True``), with clear errors."""
-    path = Path(path)
-    if not path.exists():
-        raise CheckpointError(f"{path}: checkpoint file not found")
+def load_checkpoint(path: str | os.PathLike | bytes) -> dict[str, Any]:
+    """Load a checkpoint written by :func:`save_checkpoint` (``weights_only=True``), with clear errors.
+
+    ``path`` may also be the file's bytes (how a checkpoint reaches Ray workers on machines without the file)."""
+    if isinstance(path, bytes):
+        source, path = io.BytesIO(path), Path(f"<checkpoint bytes, {len(path):,} B>")
+    else:
+        path = source = Path(path)
+        if not path.exists():
+            raise CheckpointError(f"{path}: checkpoint file not found")
     try:
-        data = torch.load(path, map_location="cpu", weights_only=True)
+        data = torch.load(source, map_location="cpu", weights_only=True)
     except (zipfile.BadZipFile, RuntimeError, EOFError, pickle.UnpicklingError, ValueError) as err:
         raise CheckpointError(f"{path}: not a valid NSactor checkpoint (truncated, corrupted, or it holds objects "
                               f"other than tensors and plain containers): {err}") from err

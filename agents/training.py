@@ -53,7 +53,8 @@ def dataset_dir(data_cfg: DictConfig, tasks: list[str], demos_per_task: int, see
     return Path(data_cfg.root) / f"demos_{hashlib.sha1(key.encode()).hexdigest()[:10]}"
 
 
-def make_dataset(data_cfg: DictConfig, tasks: list[str], demos_per_task: int, seed: int, progress: bool = True):
+def make_dataset(data_cfg: DictConfig, tasks: list[str], demos_per_task: int, seed: int, progress: bool = True,
+                 ray_address: str | None = None):
     """Collect the missing demos (resumable) and return the dataset folder."""
     root = dataset_dir(data_cfg, tasks, demos_per_task, seed)
     need = True
@@ -68,7 +69,8 @@ def make_dataset(data_cfg: DictConfig, tasks: list[str], demos_per_task: int, se
             tasks=list(tasks), demos_per_task=demos_per_task, out=str(root), workers=int(data_cfg.workers),
             seed=seed, cameras=tuple(data_cfg.cameras), image_size=int(data_cfg.image_size),
             nerf_views=int(data_cfg.nerf_views), nerf_image_size=int(data_cfg.nerf_image_size),
-            augment_every=int(data_cfg.augment_every), progress=progress))
+            augment_every=int(data_cfg.augment_every), progress=progress,
+            engine=str(data_cfg.get("engine", "local")), ray_address=ray_address))
     return root
 
 
@@ -145,6 +147,12 @@ def save_training_checkpoint(path: Path, **kw) -> None:
     save_checkpoint(path, training_payload(**kw))
 
 
+def policy_source(checkpoint, engine: str) -> str | bytes:
+    """What evaluation workers load the policy from: the path (local workers share this file system) or, for Ray
+    workers that may run on other machines, the checkpoint's bytes (shipped once through Ray's object store)."""
+    return Path(checkpoint).read_bytes() if engine == "ray" else str(checkpoint)
+
+
 def load_training_checkpoint(path) -> dict:
     """A training checkpoint of this code's model schema (older layouts are refused with a clear error)."""
     data = load_checkpoint(path)
@@ -155,8 +163,8 @@ def load_training_checkpoint(path) -> dict:
     return data
 
 
-def load_policy(checkpoint: str, record_visuals: bool = False) -> NSactorActor:
-    """An eval-mode actor from a training checkpoint (used inside evaluation workers)."""
+def load_policy(checkpoint: str | bytes, record_visuals: bool = False) -> NSactorActor:
+    """An eval-mode actor from a training checkpoint, a path or the file's bytes (used inside evaluation workers)."""
     data = load_training_checkpoint(checkpoint)
     cfg = NSactorConfig.from_dict(data["model_config"])
     actor = make_actor(cfg, language_encoder(), record_visuals=record_visuals)

@@ -12,11 +12,11 @@ import functools
 import signal
 import sys
 import time
-from collections import deque
+from collections import Counter, deque
 from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import AsyncEnvPool
 from torchrl.envs.utils import step_mdp
 from tqdm import tqdm
@@ -37,7 +37,7 @@ from .geometry import quat_to_discrete_euler
 from .multitask import MultiTaskEnv
 from .registry import task_id
 from .seeding import episode_seeds
-from .utils import atomic_write_json
+from .utils import atomic_write_json, check_engine
 
 
 @dataclass
@@ -55,6 +55,19 @@ class CollectionConfig:
     max_keyframes: int = 25
     max_attempts_per_demo: int = 3  # candidate seeds tried per requested demo before giving up on a task
     progress: bool = True
+    engine: str = "local"  # local: an AsyncEnvPool of processes | ray: Ray actors (one machine or a cluster)
+    ray_address: str | None = None  # engine=ray: a running cluster's head "HOST:PORT"; None starts a local Ray
+
+
+def env_kwargs_of(cfg: CollectionConfig) -> dict:
+    """Keyword arguments of the ``MultiTaskEnv`` every collection worker holds."""
+    return dict(cameras=tuple(cfg.cameras), image_size=cfg.image_size, nerf_views=cfg.nerf_views,
+                nerf_image_size=cfg.nerf_image_size, max_keyframes=cfg.max_keyframes,
+                augment_every=cfg.augment_every)
+
+
+def dataset_spec_of(cfg: CollectionConfig) -> DatasetSpec:
+    return DatasetSpec(tuple(cfg.cameras), cfg.image_size, cfg.nerf_views, cfg.nerf_image_size, True)
 
 
 def _rows_for_step(obs: TensorDict, action: TensorDict, nxt: TensorDict, spec: DatasetSpec) -> list[TensorDict]:
@@ -99,6 +112,27 @@ def _rows_for_step(obs: TensorDict, action: TensorDict, nxt: TensorDict, spec: D
     return rows
 
 
+_STRINGS = (K.INSTRUCTION, K.TASK, ("next", K.INSTRUCTION), ("next", K.TASK), "env_index", ("next", "env_index"))
+
+
+def record_demo(env: MultiTaskEnv, policy, task: str, seed: int, spec: DatasetSpec):
+    """Run the expert on one seeded scene in this process; returns ``(rows, success, variation, instruction)``.
+
+    The same rows as the pooled local engine produces for that scene (the Ray engine's workers run this)."""
+    td = env.reset(TensorDict({K.TASK_ID: torch.tensor([task_id(task)]), K.EPISODE_SEED: torch.tensor([seed])},
+                              batch_size=[]))
+    instruction = str(td.get_non_tensor(K.INSTRUCTION))
+    obs = td.exclude(*_STRINGS)
+    rows: list[TensorDict] = []
+    while True:
+        out = env.step(policy(obs)).exclude(*_STRINGS)
+        nxt = out["next"]
+        rows += _rows_for_step(out, out[K.ACTION], nxt, spec)
+        if bool(nxt[K.DONE]) or not bool(nxt[K.EXPERT, K.EXPERT_VALID]):
+            return torch.stack(rows), bool(nxt[K.SUCCESS]), int(out[K.VARIATION]), instruction
+        obs = step_mdp(out)
+
+
 def _die_with_parent() -> None:
     """Linux: the kernel kills this worker when the collecting process dies (even by SIGKILL), so a killed
     collection leaves no orphaned env workers behind."""
@@ -115,152 +149,194 @@ def _worker_env(tasks: list[str], env_kwargs: dict) -> MultiTaskEnv:
     return MultiTaskEnv(tasks, **env_kwargs)
 
 
+class CollectionRun:
+    """What both engines share: the writer, the job list (task, index, seed), commits and the stats.
+
+    A job is one requested demo index; ``finish`` commits a successful demo (one ``DemoWriter.add_demo``, atomic)
+    or records the index as failed (the expert did not succeed on that scene, so the next candidate seed is tried).
+    """
+
+    def __init__(self, cfg: CollectionConfig):
+        self.cfg = cfg
+        self.spec = dataset_spec_of(cfg)
+        # capacity estimate: keyframes (<= 12 per demo on our tasks) plus augmentation rows; grows if exceeded
+        per_demo = 12 * (1 + (3 if cfg.augment_every else 0))
+        collection = {
+            "seed": cfg.seed, "augment_every": cfg.augment_every, "max_keyframes": cfg.max_keyframes,
+            "cameras": {c.name: {"eye": c.eye, "target": c.target, "fovy": c.fovy} for c in STATIC_CAMERAS},
+        }
+        self.writer = DemoWriter(cfg.out, self.spec, capacity=max(1, per_demo * cfg.demos_per_task * len(cfg.tasks)),
+                                 collection=collection)
+        done = self.writer.committed()
+        self.failed = {t: set(v) for t, v in self.writer.meta.collection.get("failed", {}).items()}
+        self.jobs: deque = deque()
+        self.remaining = {}
+        for t in cfg.tasks:
+            have = done.get(t, set())
+            need = cfg.demos_per_task - len(have)
+            self.remaining[t] = max(need, 0)
+            if need <= 0:
+                continue
+            limit = cfg.demos_per_task * cfg.max_attempts_per_demo
+            candidates = [i for i in range(limit) if i not in have and i not in self.failed.get(t, set())]
+            seeds = episode_seeds(cfg.seed, t, limit)
+            self.jobs.extend((t, i, seeds[i]) for i in candidates)
+        self.total = sum(self.remaining.values())
+        self.outstanding = Counter()  # jobs of each task handed to a worker and not finished
+        self.stats = {"demos": 0, "workers": cfg.workers, "engine": cfg.engine, "demos_per_minute": 0.0,
+                      "bytes_per_transition": self.spec.bytes_per_row(), "failed_demos": 0, "rows": 0,
+                      "worker_restarts": 0}
+        self.t0 = self.t_ready = time.perf_counter()
+        self._ready = False
+        self.bars, self.overall = {}, None
+
+    def __enter__(self):
+        self.bars = {t: tqdm(total=n, desc=t, disable=not self.cfg.progress, leave=False, position=i + 1)
+                     for i, (t, n) in enumerate(self.remaining.items()) if n > 0}
+        self.overall = tqdm(total=self.total, desc="demos", disable=not self.cfg.progress, position=0)
+        return self
+
+    def __exit__(self, *exc):
+        for bar in self.bars.values():
+            bar.close()
+        if self.overall is not None:
+            self.overall.close()
+        return False
+
+    def worker_ready(self) -> None:
+        if not self._ready:  # throughput counts once a worker is up
+            self.t_ready, self._ready = time.perf_counter(), True
+
+    def next_job(self):
+        """The next candidate of a task that still needs more demos than are being recorded. Never more jobs of a
+        task run at once than it misses, so the committed indices are the first successful candidates in order,
+        however many workers there are and whichever finishes first."""
+        self.jobs = deque(j for j in self.jobs if self.remaining[j[0]] > 0)
+        for k, job in enumerate(self.jobs):
+            t = job[0]
+            if self.remaining[t] - self.outstanding[t] > 0:
+                del self.jobs[k]
+                self.outstanding[t] += 1
+                return job
+        return None
+
+    def redo(self, jobs: list) -> None:
+        """A worker died holding ``jobs``: nothing of them was committed; run them again first."""
+        for t, _, _ in jobs:
+            self.outstanding[t] -= 1
+        self.jobs.extendleft(reversed(jobs))
+        self.stats["worker_restarts"] += 1
+
+    def finish(self, job, rows: TensorDictBase, success: bool, variation: int, instruction: str) -> None:
+        t, i, s = job
+        self.outstanding[t] -= 1
+        if success and self.remaining[t] > 0:
+            self.writer.add_demo(rows, t, i, s, variation, instruction, semantic_labels(t))
+            self.remaining[t] -= 1
+            self.stats["demos"] += 1
+            self.stats["rows"] += len(rows)
+            self.bars[t].update(1)
+            self.overall.update(1)
+        elif not success:
+            self.failed.setdefault(t, set()).add(i)
+            self.writer.meta.collection["failed"] = {k: sorted(v) for k, v in self.failed.items()}
+            self.stats["failed_demos"] += 1
+
+    def close(self) -> dict:
+        if any(n > 0 for n in self.remaining.values()):
+            raise RuntimeError(f"could not collect every demo; still missing {self.remaining} (the expert failed on "
+                               f"more than {self.cfg.max_attempts_per_demo}x the requested seeds)")
+        end = time.perf_counter()
+        if self.total:
+            self.stats["seconds"] = end - self.t0
+            self.stats["startup_seconds"] = self.t_ready - self.t0
+            self.stats["demos_per_minute"] = 60.0 * self.stats["demos"] / max(end - self.t_ready, 1e-9)
+        atomic_write_json(self.writer.root / "collect_stats.json", self.stats)
+        return self.stats
+
+
 def collect_demos(cfg: CollectionConfig) -> dict:
     """Collect (or complete) ``demos_per_task`` expert demos per task into ``cfg.out``; returns the run stats."""
     if cfg.demos_per_task < 0 or cfg.workers < 1:
         raise ValueError(f"demos_per_task must be >= 0 and workers >= 1, got {cfg.demos_per_task}, {cfg.workers}")
-    spec = DatasetSpec(tuple(cfg.cameras), cfg.image_size, cfg.nerf_views, cfg.nerf_image_size, True)
-    env_kwargs = dict(cameras=tuple(cfg.cameras), image_size=cfg.image_size, nerf_views=cfg.nerf_views,
-                      nerf_image_size=cfg.nerf_image_size, max_keyframes=cfg.max_keyframes,
-                      augment_every=cfg.augment_every)
-    # capacity estimate: keyframes (<= 12 per demo on our tasks) plus augmentation rows; grows if exceeded
-    per_demo = 12 * (1 + (3 if cfg.augment_every else 0))
-    collection = {
-        "seed": cfg.seed, "augment_every": cfg.augment_every, "max_keyframes": cfg.max_keyframes,
-        "cameras": {c.name: {"eye": c.eye, "target": c.target, "fovy": c.fovy} for c in STATIC_CAMERAS},
-    }
-    writer = DemoWriter(cfg.out, spec, capacity=max(1, per_demo * cfg.demos_per_task * len(cfg.tasks)),
-                        collection=collection)
-    done = writer.committed()
-    failed = {t: set(v) for t, v in writer.meta.collection.get("failed", {}).items()}
+    check_engine(cfg.engine)
+    if cfg.engine == "ray":
+        from .ray_engine import collect_demos_ray
 
-    jobs: deque = deque()
-    missing_per_task = {}
-    for t in cfg.tasks:
-        have = done.get(t, set())
-        need = cfg.demos_per_task - len(have)
-        missing_per_task[t] = max(need, 0)
-        if need <= 0:
-            continue
-        limit = cfg.demos_per_task * cfg.max_attempts_per_demo
-        candidates = [i for i in range(limit) if i not in have and i not in failed.get(t, set())]
-        seeds = episode_seeds(cfg.seed, t, limit)
-        jobs.extend((t, i, seeds[i]) for i in candidates)
-    total = sum(missing_per_task.values())
-    stats = {"demos": 0, "workers": cfg.workers, "demos_per_minute": 0.0,
-             "bytes_per_transition": spec.bytes_per_row(), "failed_demos": 0, "rows": 0}
-    t0 = time.perf_counter()
-    if total == 0:
-        atomic_write_json(writer.root / "collect_stats.json", stats)
-        return stats
-
-    remaining = dict(missing_per_task)
-    bars = {t: tqdm(total=n, desc=t, disable=not cfg.progress, leave=False, position=i + 1)
-            for i, (t, n) in enumerate(missing_per_task.items()) if n > 0}
-    overall = tqdm(total=total, desc="demos", disable=not cfg.progress, position=0)
-
-    t_ready = t0
-    make = functools.partial(_worker_env, list(cfg.tasks), env_kwargs)
+        return collect_demos_ray(cfg)
+    run = CollectionRun(cfg)
+    if run.total == 0:
+        return run.close()
+    spec = run.spec
+    make = functools.partial(_worker_env, list(cfg.tasks), env_kwargs_of(cfg))
     # Each worker runs its own episodes at its own pace (an AsyncEnvPool, not a lock-stepped ParallelEnv): keyframe
     # and reset times differ by task and a lock-step batch waits for its slowest member (measured: 2 lock-stepped
     # workers gave 1.16x one worker). One worker is a subprocess too, so W=1 and W=2 do the same work per demo.
     env = AsyncEnvPool([make] * cfg.workers, backend="multiprocessing", stack="lazy", exchange="queue")
     policy = ExpertPolicy()
     W = cfg.workers
-    try:
-        def next_job():
-            while jobs:
-                t, i, s = jobs.popleft()
-                if remaining[t] > 0:
-                    return t, i, s
-            return None
+    with run:
+        try:
+            def send_reset(w):
+                t, _, s = assigned[w]
+                env.async_reset_send(TensorDict({K.TASK_ID: torch.tensor([[task_id(t)]]),
+                                                 K.EPISODE_SEED: torch.tensor([[s]])}, batch_size=[1]), env_index=[w])
 
-        def send_reset(w):
-            t, _, s = assigned[w]
-            env.async_reset_send(TensorDict({K.TASK_ID: torch.tensor([[task_id(t)]]),
-                                             K.EPISODE_SEED: torch.tensor([[s]])}, batch_size=[1]), env_index=[w])
+            def send_step(w, obs):
+                env.async_step_send(policy(obs).unsqueeze(0), env_index=[w])
 
-        def send_step(w, obs):
-            env.async_step_send(policy(obs).unsqueeze(0), env_index=[w])
+            def received(kind):
+                recv = env.async_reset_recv if kind == "reset" else env.async_step_recv
+                try:
+                    batch = recv(min_get=1, timeout=0)
+                except TimeoutError:
+                    return []
+                idx = batch.get("env_index")
+                idx = idx.tolist() if hasattr(idx, "tolist") else list(idx)
+                return [(int(w), batch[j]) for j, w in enumerate(idx)]
 
-        def received(kind):
-            recv = env.async_reset_recv if kind == "reset" else env.async_step_recv
-            try:
-                batch = recv(min_get=1, timeout=0)
-            except TimeoutError:
-                return []
-            idx = batch.get("env_index")
-            idx = idx.tolist() if hasattr(idx, "tolist") else list(idx)
-            return [(int(w), batch[j]) for j, w in enumerate(idx)]
-
-        assigned = [next_job() for _ in range(W)]
-        pending = {}  # worker -> "reset" | "step"
-        for w in range(W):
-            if assigned[w] is not None:
-                send_reset(w)
-                pending[w] = "reset"
-        instructions = [""] * W
-        rows: list[list[TensorDict]] = [[] for _ in range(W)]
-        ready = False
-        while pending:
-            events = [(w, td, "reset") for w, td in received("reset")] if "reset" in pending.values() else []
-            if "step" in pending.values():
-                events += [(w, td, "step") for w, td in received("step")]
-            if not events:
-                time.sleep(0.002)
-                continue
-            for w, td, kind in events:
-                del pending[w]
-                if kind == "reset":
-                    if not ready:
-                        t_ready, ready = time.perf_counter(), True  # throughput counts once a worker is up
-                    # strings stay out of the stored rows (the memmap storage keeps only the first string)
-                    instructions[w] = str(td.get_non_tensor(K.INSTRUCTION))
-                    obs = td.exclude(K.INSTRUCTION, K.TASK, "env_index")
-                    send_step(w, obs)
-                    pending[w] = "step"
-                    continue
-                out_w = td.exclude(K.INSTRUCTION, K.TASK, ("next", K.INSTRUCTION), ("next", K.TASK), "env_index",
-                                   ("next", "env_index"))
-                nxt = out_w["next"]
-                rows[w] += _rows_for_step(out_w, out_w[K.ACTION], nxt, spec)
-                finished = bool(nxt[K.DONE]) or not bool(nxt[K.EXPERT, K.EXPERT_VALID])
-                if not finished:
-                    send_step(w, step_mdp(out_w))
-                    pending[w] = "step"
-                    continue
-                t, i, s = assigned[w]
-                if bool(nxt[K.SUCCESS]) and remaining[t] > 0:
-                    writer.add_demo(torch.stack(rows[w]), t, i, s, int(out_w[K.VARIATION]), instructions[w],
-                                    semantic_labels(t))
-                    remaining[t] -= 1
-                    stats["demos"] += 1
-                    stats["rows"] += len(rows[w])
-                    bars[t].update(1)
-                    overall.update(1)
-                elif not bool(nxt[K.SUCCESS]):
-                    failed.setdefault(t, set()).add(i)
-                    writer.meta.collection["failed"] = {k: sorted(v) for k, v in failed.items()}
-                    stats["failed_demos"] += 1
-                rows[w] = []
-                assigned[w] = next_job()
+            assigned = [run.next_job() for _ in range(W)]
+            pending = {}  # worker -> "reset" | "step"
+            for w in range(W):
                 if assigned[w] is not None:
                     send_reset(w)
                     pending[w] = "reset"
-        if any(n > 0 for n in remaining.values()):
-            raise RuntimeError(f"could not collect every demo; still missing {remaining} (the expert failed on "
-                               f"more than {cfg.max_attempts_per_demo}x the requested seeds)")
-    finally:
-        env.close()
-        for b in bars.values():
-            b.close()
-        overall.close()
-    end = time.perf_counter()
-    stats["seconds"] = end - t0
-    stats["startup_seconds"] = t_ready - t0
-    stats["demos_per_minute"] = 60.0 * stats["demos"] / max(end - t_ready, 1e-9)
-    atomic_write_json(writer.root / "collect_stats.json", stats)
-    return stats
+            instructions = [""] * W
+            rows: list[list[TensorDict]] = [[] for _ in range(W)]
+            while pending:
+                events = [(w, td, "reset") for w, td in received("reset")] if "reset" in pending.values() else []
+                if "step" in pending.values():
+                    events += [(w, td, "step") for w, td in received("step")]
+                if not events:
+                    time.sleep(0.002)
+                    continue
+                for w, td, kind in events:
+                    del pending[w]
+                    if kind == "reset":
+                        run.worker_ready()
+                        # strings stay out of the stored rows (the memmap storage keeps only the first string)
+                        instructions[w] = str(td.get_non_tensor(K.INSTRUCTION))
+                        send_step(w, td.exclude(*_STRINGS))
+                        pending[w] = "step"
+                        continue
+                    out_w = td.exclude(*_STRINGS)
+                    nxt = out_w["next"]
+                    rows[w] += _rows_for_step(out_w, out_w[K.ACTION], nxt, spec)
+                    finished = bool(nxt[K.DONE]) or not bool(nxt[K.EXPERT, K.EXPERT_VALID])
+                    if not finished:
+                        send_step(w, step_mdp(out_w))
+                        pending[w] = "step"
+                        continue
+                    run.finish(assigned[w], torch.stack(rows[w]), bool(nxt[K.SUCCESS]), int(out_w[K.VARIATION]),
+                               instructions[w])
+                    rows[w] = []
+                    assigned[w] = run.next_job()
+                    if assigned[w] is not None:
+                        send_reset(w)
+                        pending[w] = "reset"
+        finally:
+            env.close()
+    return run.close()
 
 
 @functools.cache

@@ -25,6 +25,7 @@ from tensordict import TensorDict
 
 from . import keys as K
 from .seeding import episode_seeds
+from .utils import check_engine
 
 
 @dataclass
@@ -38,6 +39,8 @@ class EvalConfig:
     torch_threads: int = 1  # per worker; fixed so that results do not depend on the number of workers
     env_kwargs: dict = field(default_factory=dict)
     progress: bool = True
+    engine: str = "local"  # local worker processes | ray actors (one machine or a cluster)
+    ray_address: str | None = None  # engine=ray: a running cluster's head "HOST:PORT"; None starts a local Ray
 
 
 @dataclass
@@ -53,16 +56,45 @@ class EpisodeResult:
     seconds: float = 0.0
 
 
-def _worker(worker_id: int, jobs, results, current, policy_factory, tasks, env_kwargs, max_keyframes, threads,
-            episode_hook):
+def make_worker_state(policy_factory, tasks, env_kwargs, max_keyframes, threads):
+    """The policy and the env one evaluation worker holds (a local process or a Ray actor)."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     torch.set_num_threads(threads)
     from .multitask import MultiTaskEnv
+
+    policy = policy_factory()
+    env = MultiTaskEnv(list(tasks), **{**env_kwargs, "max_keyframes": max_keyframes})
+    return policy, env
+
+
+def run_episode(env, policy, task: str, index: int, seed: int, max_keyframes: int,
+                episode_hook: Callable | None = None) -> EpisodeResult:
+    """One seeded episode with ``env.rollout``; an exception is reported in the result, never raised."""
     from .registry import task_id
 
+    t0 = time.perf_counter()
     try:
-        policy = policy_factory()
-        env = MultiTaskEnv(list(tasks), **{**env_kwargs, "max_keyframes": max_keyframes})
+        td = env.reset(TensorDict({K.TASK_ID: torch.tensor([task_id(task)]),
+                                   K.EPISODE_SEED: torch.tensor([seed])}, batch_size=[]))
+        variation, instruction = int(td[K.VARIATION]), str(td[K.INSTRUCTION])
+        with torch.no_grad():
+            rollout = env.rollout(max_keyframes, policy, auto_reset=False, tensordict=td,
+                                  break_when_any_done=True)
+        success = bool(rollout["next", K.SUCCESS].any())
+        res = EpisodeResult(task, index, seed, success, int(rollout.batch_size[0]), variation, instruction,
+                            seconds=time.perf_counter() - t0)
+        if episode_hook is not None:
+            episode_hook(res, rollout)
+    except Exception as err:  # noqa: BLE001 - a failing episode must not stop the evaluation
+        res = EpisodeResult(task, index, seed, False, 0, error=f"exception: {err!r}",
+                            seconds=time.perf_counter() - t0)
+    return res
+
+
+def _worker(worker_id: int, jobs, results, current, policy_factory, tasks, env_kwargs, max_keyframes, threads,
+            episode_hook):
+    try:
+        policy, env = make_worker_state(policy_factory, tasks, env_kwargs, max_keyframes, threads)
     except Exception:  # noqa: BLE001 - reported to the parent, which then fails loudly
         results.put(("fatal", worker_id, None, traceback.format_exc()))
         return
@@ -75,25 +107,41 @@ def _worker(worker_id: int, jobs, results, current, policy_factory, tasks, env_k
         # Shared memory, not the queue: a message queued just before a crash can be lost with the process.
         current[2 * worker_id + 1] = time.time()
         current[2 * worker_id] = job_id
-        t0 = time.perf_counter()
-        try:
-            td = env.reset(TensorDict({K.TASK_ID: torch.tensor([task_id(task)]),
-                                       K.EPISODE_SEED: torch.tensor([seed])}, batch_size=[]))
-            variation, instruction = int(td[K.VARIATION]), str(td[K.INSTRUCTION])
-            with torch.no_grad():
-                rollout = env.rollout(max_keyframes, policy, auto_reset=False, tensordict=td,
-                                      break_when_any_done=True)
-            success = bool(rollout["next", K.SUCCESS].any())
-            res = EpisodeResult(task, index, seed, success, int(rollout.batch_size[0]), variation, instruction,
-                                seconds=time.perf_counter() - t0)
-            if episode_hook is not None:
-                episode_hook(res, rollout)
-        except Exception as err:  # noqa: BLE001 - a failing episode must not stop the evaluation
-            res = EpisodeResult(task, index, seed, False, 0, error=f"exception: {err!r}",
-                                seconds=time.perf_counter() - t0)
+        res = run_episode(env, policy, task, index, seed, max_keyframes, episode_hook)
         results.put(("done", worker_id, job_id, res))
         current[2 * worker_id] = -1
     env.close()
+
+
+def episode_jobs(cfg: EvalConfig) -> list[tuple[str, int, int]]:
+    """Every (task, episode index, scene seed) of an evaluation, in report order."""
+    return [(t, i, s) for t in cfg.tasks for i, s in enumerate(episode_seeds(cfg.seed, t, cfg.episodes_per_task))]
+
+
+def summarize(cfg: EvalConfig, episodes: list[EpisodeResult], t_start: float, t_ready: float | None,
+              t_end: float, restarts: int) -> dict:
+    """The evaluation report (the same for every engine)."""
+    per_task = {}
+    for t in cfg.tasks:
+        rs = [r for r in episodes if r.task == t]
+        per_task[t] = {
+            "success_rate": sum(r.success for r in rs) / max(len(rs), 1),
+            "episodes": len(rs),
+            "mean_keyframes": sum(r.keyframes for r in rs) / max(len(rs), 1),
+        }
+    steady = t_end - (t_ready if t_ready is not None else t_start)
+    return {
+        "seed": cfg.seed,
+        "engine": cfg.engine,
+        "tasks": per_task,
+        "mean_success": sum(v["success_rate"] for v in per_task.values()) / max(len(per_task), 1),
+        "episodes_per_second": len(episodes) / max(steady, 1e-9),
+        "seconds": t_end - t_start,
+        "workers": cfg.workers,
+        "worker_restarts": restarts,
+        "failed_by_error": [r.__dict__ for r in episodes if r.error],
+        "episodes": [r.__dict__ for r in episodes],
+    }
 
 
 def evaluate_policy(policy_factory: Callable[[], object], cfg: EvalConfig,
@@ -105,8 +153,13 @@ def evaluate_policy(policy_factory: Callable[[], object], cfg: EvalConfig,
     """
     if cfg.workers < 1 or cfg.episodes_per_task < 0:
         raise ValueError(f"workers must be >= 1 and episodes_per_task >= 0, got {cfg.workers}, {cfg.episodes_per_task}")
+    check_engine(cfg.engine)
+    if cfg.engine == "ray":
+        from .ray_engine import evaluate_policy_ray
+
+        return evaluate_policy_ray(policy_factory, cfg, episode_hook)
     ctx = mp.get_context("spawn")
-    job_list = [(t, i, s) for t in cfg.tasks for i, s in enumerate(episode_seeds(cfg.seed, t, cfg.episodes_per_task))]
+    job_list = episode_jobs(cfg)
     jobs, results = ctx.Queue(), ctx.Queue()
     current = ctx.Array("d", [-1.0, 0.0] * cfg.workers, lock=False)  # per worker: running job id, start time
     for j, job in enumerate(job_list):
@@ -188,23 +241,4 @@ def evaluate_policy(policy_factory: Callable[[], object], cfg: EvalConfig,
         bar.close()
     t_end = time.perf_counter()
     episodes = [done[j] for j in range(len(job_list))]
-    per_task = {}
-    for t in cfg.tasks:
-        rs = [r for r in episodes if r.task == t]
-        per_task[t] = {
-            "success_rate": sum(r.success for r in rs) / max(len(rs), 1),
-            "episodes": len(rs),
-            "mean_keyframes": sum(r.keyframes for r in rs) / max(len(rs), 1),
-        }
-    steady = t_end - (t_ready if t_ready is not None else t_start)
-    return {
-        "seed": cfg.seed,
-        "tasks": per_task,
-        "mean_success": sum(v["success_rate"] for v in per_task.values()) / max(len(per_task), 1),
-        "episodes_per_second": len(episodes) / max(steady, 1e-9),
-        "seconds": t_end - t_start,
-        "workers": cfg.workers,
-        "worker_restarts": restarts,
-        "failed_by_error": [r.__dict__ for r in episodes if r.error],
-        "episodes": [r.__dict__ for r in episodes],
-    }
+    return summarize(cfg, episodes, t_start, t_ready, t_end, restarts)

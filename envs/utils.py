@@ -27,3 +27,14 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
 
 def atomic_write_json(path: str | os.PathLike, obj, indent: int = 2) -> None:
     atomic_write_bytes(path, (json.dumps(obj, indent=indent) + "\n").encode())
+
+
+ENGINES = ("local", "ray")
+
+
+def check_engine(engine: str) -> str:
+    """``engine`` of collection and evaluation: local worker processes or Ray actors."""
+    if engine not in ENGINES:
+        raise ValueError(f"engine={engine!r} is not supported; use one of {', '.join(ENGINES)} "
+                         f"(ray needs the optional extra: pip install -e '.[ray]')")
+    return engine

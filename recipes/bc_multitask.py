@@ -33,6 +33,7 @@ from nsactor.agents.training import (
     make_dataset,
     make_tokenizer,
     model_config,
+    policy_source,
     save_training_checkpoint,
     train_step,
 )
@@ -45,17 +46,19 @@ from tqdm import tqdm
 
 
 # --------------------------------------------------------------------------------------------
-def make_env_config(eval_cfg: DictConfig, data_cfg: DictConfig, tasks: list[str], episodes: int) -> EvalConfig:
+def make_env_config(cfg: DictConfig, tasks: list[str], episodes: int) -> EvalConfig:
     """Evaluation envs: the policy cameras at the training image size, no extra views."""
+    eval_cfg, data_cfg = cfg.eval, cfg.data
     return EvalConfig(tasks=tasks, episodes_per_task=episodes, workers=int(eval_cfg.workers), seed=int(eval_cfg.seed),
-                      max_keyframes=int(eval_cfg.max_keyframes),
+                      max_keyframes=int(eval_cfg.max_keyframes), engine=str(eval_cfg.engine),
+                      ray_address=cfg.ray.address,
                       env_kwargs=dict(cameras=tuple(data_cfg.cameras), image_size=int(data_cfg.image_size),
                                       nerf_views=0))
 
 
 def make_buffer(cfg: DictConfig, tasks: list[str]):
     n = int(cfg.demos_per_task)
-    root = make_dataset(cfg.data, tasks, n, int(cfg.data.seed), progress=cfg.progress)
+    root = make_dataset(cfg.data, tasks, n, int(cfg.data.seed), progress=cfg.progress, ray_address=cfg.ray.address)
     return dataset_for_training(root, cfg.train, int(cfg.seed), demos_per_task=n)
 
 
@@ -73,8 +76,8 @@ def make_optimizer(train_cfg: DictConfig, loss):
 
 def evaluate(checkpoint: Path, cfg: DictConfig, tasks: list[str], episodes: int, out: Path | None, rerun: str):
     hook = RerunEpisodeLogger(out / "rerun") if (out is not None and rerun != "off") else None
-    factory = functools.partial(load_policy, str(checkpoint), hook is not None)
-    res = evaluate_policy(factory, make_env_config(cfg.eval, cfg.data, tasks, episodes), episode_hook=hook)
+    factory = functools.partial(load_policy, policy_source(checkpoint, cfg.eval.engine), hook is not None)
+    res = evaluate_policy(factory, make_env_config(cfg, tasks, episodes), episode_hook=hook)
     res["checkpoint"] = str(checkpoint)
     return res
 

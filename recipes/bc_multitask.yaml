@@ -18,6 +18,7 @@ data:                         # -> nsactor.agents.training.make_dataset
   nerf_views: 19              # extra views for the neural feature field (paper: 19)
   nerf_image_size: 64         # smaller than the policy images to keep the dataset and rendering cheap on CPU
   augment_every: 10           # PerAct demo augmentation (every 10th dense frame); 0 = off
+  engine: local               # local | ray (collection workers as Ray actors, at ray.address)
 
 tokenizer:                    # -> nsactor.agents.training.make_tokenizer
   checkpoint: null            # our own tokenizer checkpoint (default: out/tokenizer.pt, pretrained if missing)
@@ -55,6 +56,10 @@ eval:                         # -> nsactor.envs.evaluation.evaluate_policy
   generalization: true        # Table III on the four unseen variants
   generalization_episodes: 20
   max_keyframes: 25
+  engine: local               # local worker processes | ray (Ray actors at ray.address; same outcomes)
+
+ray:
+  address: null               # data.engine / eval.engine = ray: a cluster's head HOST:PORT; null = a local Ray
 
 logger:
   backend: csv                # csv | tensorboard | wandb | '' (none)

@@ -2,7 +2,9 @@
 
     python recipes/collect_demos.py tasks=all demos_per_task=10 workers=2 seed=0 out=DIR
 
-Re-running into an existing DIR adds only what is missing. Writes ``DIR/collect_stats.json``
+Re-running into an existing DIR adds only what is missing. ``engine=ray ray.address=HOST:PORT`` runs the workers
+as Ray actors on a cluster (``ray.address`` unset: a local Ray instance); the dataset is the same.
+Writes ``DIR/collect_stats.json``
 (``demos``, ``workers``, ``demos_per_minute``, ``bytes_per_transition``). Open the result with
 ``nsactor.envs.dataset.load_demos(DIR)``.
 """
@@ -22,6 +24,7 @@ def main(cfg: DictConfig) -> None:
         workers=int(cfg.workers), seed=int(cfg.seed), cameras=tuple(cfg.cameras), image_size=int(cfg.image_size),
         nerf_views=int(cfg.nerf_views), nerf_image_size=int(cfg.nerf_image_size),
         augment_every=int(cfg.augment_every), max_keyframes=int(cfg.max_keyframes), progress=bool(cfg.progress),
+        engine=str(cfg.engine), ray_address=cfg.ray.address,
     ))
     print(" ".join(f"{k}={v:.2f}" if isinstance(v, float) else f"{k}={v}" for k, v in stats.items()))
 

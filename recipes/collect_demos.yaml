@@ -1,4 +1,5 @@
 # python recipes/collect_demos.py tasks=all demos_per_task=10 workers=2 seed=0 out=DIR
+# python recipes/collect_demos.py ... engine=ray ray.address=HEAD_IP:6379 workers=32   (a Ray cluster; README)
 tasks: train            # 'all', 'train' (the ten training tasks), 'eval_only', a name or a list [a,b]
 demos_per_task: 10
 workers: 2
@@ -11,6 +12,9 @@ nerf_image_size: 128
 augment_every: 0        # PerAct demo augmentation: every n-th dense frame (PerAct: 10); 0 = off
 max_keyframes: 25
 progress: true
+engine: local           # local (an AsyncEnvPool of processes on this machine) | ray (Ray actors, one per worker)
+ray:
+  address: null         # engine=ray: a running cluster's head HOST:PORT; null starts a local Ray instance
 
 hydra:
   run:

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import hydra
 from nsactor.agents.rerun_viz import RerunEpisodeLogger, rerun_mode, show_recordings
-from nsactor.agents.training import load_policy
+from nsactor.agents.training import load_policy, policy_source
 from nsactor.envs import resolve_tasks
 from nsactor.envs.evaluation import EvalConfig, evaluate_policy
 from nsactor.envs.experts import ExpertPolicy, oracle_mix_factory
@@ -33,12 +33,13 @@ def main(cfg: DictConfig) -> None:
     else:
         if not Path(cfg.checkpoint).exists():
             raise FileNotFoundError(f"checkpoint {cfg.checkpoint!r} does not exist")
-        factory = functools.partial(load_policy, str(cfg.checkpoint), hook is not None)
+        factory = functools.partial(load_policy, policy_source(cfg.checkpoint, cfg.engine), hook is not None)
     if cfg.oracle:  # diagnostic: these action fields come from the expert, the rest from the policy
         factory = functools.partial(oracle_mix_factory, factory, tuple(cfg.oracle))
     ecfg = EvalConfig(tasks=resolve_tasks(cfg.tasks), episodes_per_task=int(cfg.episodes_per_task),
                       workers=int(cfg.workers), seed=int(cfg.seed), max_keyframes=int(cfg.max_keyframes),
                       episode_timeout=float(cfg.episode_timeout), progress=bool(cfg.progress),
+                      engine=str(cfg.engine), ray_address=cfg.ray.address,
                       env_kwargs=dict(cameras=tuple(cfg.cameras), image_size=int(cfg.image_size), nerf_views=0))
     res = evaluate_policy(factory, ecfg, episode_hook=hook)
     report = {"checkpoint": str(cfg.checkpoint), "oracle": list(cfg.oracle), **res}

@@ -12,6 +12,9 @@ image_size: 128
 oracle: []            # diagnostic: action fields taken from the expert, e.g. [quaternion,gripper_open]
 rerun: "off"          # off | save | spawn | serve
 progress: true
+engine: local         # local worker processes | ray (Ray actors; same per-episode outcomes)
+ray:
+  address: null       # engine=ray: a running cluster's head HOST:PORT; null starts a local Ray instance
 
 hydra:
   run:
