@@ -7,14 +7,18 @@ training checkpoint payload with everything ``resume=true`` restores.
 
 from __future__ import annotations
 
+import datetime
 import functools
 import hashlib
 import json
 import math
+import os
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
+import torch.distributed as dist
 from nsactor.envs import keys as K
 from nsactor.envs import registered_tasks
 from nsactor.envs.collection import CollectionConfig, collect_demos
@@ -25,7 +29,7 @@ from nsactor.modules.teachers import MiniLMLanguageEncoder, SemanticLabelTeacher
 from nsactor.modules.voxelizer import Voxelizer
 from nsactor.modules.vqvae import MultiScaleVQVAE
 from omegaconf import DictConfig, OmegaConf
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 
 from .checkpoint import CheckpointError, load_checkpoint, rng_state, save_checkpoint
 from .nsactor import (
@@ -187,6 +191,104 @@ def dataset_for_training(root: Path, train_cfg: DictConfig, seed: int, demos_per
 
 
 # --------------------------------------------------------------------------------------------
+# data-parallel training (torchrun + DistributedDataParallel)
+# --------------------------------------------------------------------------------------------
+TORCHRUN_VARS = ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT")
+# Rank 0 alone evaluates (minutes to hours on CPU) while the other ranks wait in the next collective; the default
+# 30 min timeout of a process group would kill a long evaluation.
+DIST_TIMEOUT = datetime.timedelta(hours=6)
+
+
+@dataclass
+class DistributedContext:
+    """Where this process sits in a data-parallel run (``world_size == 1``: an ordinary one-process run)."""
+
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+    device: torch.device = field(default_factory=lambda: torch.device("cpu"))
+
+    @property
+    def enabled(self) -> bool:
+        return dist.is_available() and dist.is_initialized()
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    def barrier(self) -> None:
+        if self.enabled:
+            dist.barrier()
+
+    def mean(self, losses: TensorDictBase) -> TensorDictBase:
+        """The average over ranks of per-rank scalars (each rank's mean over its equal share = the global mean)."""
+        if not self.enabled:
+            return losses
+        keys = list(losses.keys())
+        flat = torch.stack([losses.get(k).detach().float().reshape(()) for k in keys]).to(self.device)
+        dist.all_reduce(flat)
+        flat /= self.world_size
+        return TensorDict({k: v.cpu() for k, v in zip(keys, flat.unbind(0), strict=True)}, batch_size=[])
+
+    def close(self) -> None:
+        if self.enabled:
+            dist.destroy_process_group()
+
+
+def init_distributed(enabled: bool, device: str = "cpu") -> DistributedContext:
+    """Join the torchrun process group (gloo on CPU, nccl on CUDA) when ``enabled``; refuses to run without one."""
+    dev = torch.device(device)
+    if not enabled:
+        return DistributedContext(device=dev)
+    missing = [v for v in TORCHRUN_VARS if v not in os.environ]
+    if missing:
+        raise RuntimeError(f"train.distributed=true needs the environment torchrun sets up (missing {missing}); "
+                           f"launch with: torchrun --nproc_per_node=2 recipes/bc_multitask.py train.distributed=true "
+                           f"[overrides]  (several machines: add --nnodes=N --node_rank=I "
+                           f"--rdzv_endpoint=HOST:PORT)")
+    local_rank = int(os.environ["LOCAL_RANK"])
+    if dev.type == "cuda":
+        dev = torch.device("cuda", local_rank)
+        torch.cuda.set_device(dev)
+    dist.init_process_group("nccl" if dev.type == "cuda" else "gloo", timeout=DIST_TIMEOUT)
+    return DistributedContext(dist.get_rank(), dist.get_world_size(), local_rank, dev)
+
+
+class _PlainOutputs(torch.nn.Module):
+    """The loss with a plain ``dict`` of tensors as output: DDP looks for the output tensors to find the parameters
+    a step did not use, and does not look inside a TensorDict."""
+
+    def __init__(self, loss: NSactorLoss):
+        super().__init__()
+        self.loss = loss
+
+    def forward(self, batch):
+        return dict(self.loss(batch).items())
+
+
+class DataParallelLoss(torch.nn.Module):
+    """``DistributedDataParallel`` around an ``NSactorLoss``: the same TensorDict in, named losses out; gradients are
+    averaged over the ranks during ``backward``."""
+
+    def __init__(self, loss: NSactorLoss, ctx: DistributedContext):
+        super().__init__()
+        from torch.nn.parallel import DistributedDataParallel
+
+        ids = [ctx.device.index] if ctx.device.type == "cuda" else None
+        # the rendering branch (lambda_recon = 0 in the cpu preset) takes no part in the graph
+        self.ddp = DistributedDataParallel(_PlainOutputs(loss), device_ids=ids, find_unused_parameters=True)
+
+    def forward(self, batch) -> TensorDictBase:
+        return TensorDict(self.ddp(batch), batch_size=[])
+
+
+def data_parallel(loss: NSactorLoss, ctx: DistributedContext):
+    """``loss`` wrapped for data-parallel training in a distributed run (parameters broadcast from rank 0 when
+    wrapped), else ``loss`` itself."""
+    return DataParallelLoss(loss, ctx) if ctx.enabled else loss
+
+
+# --------------------------------------------------------------------------------------------
 # model config and optimization
 # --------------------------------------------------------------------------------------------
 def model_config(model_cfg: DictConfig, cameras) -> NSactorConfig:
@@ -222,16 +324,24 @@ def learning_rate(train_cfg: DictConfig, step: int, progress: float) -> float:
     return base * scale
 
 
-def train_step(loss: NSactorLoss, optimizer, batch, lr: float) -> tuple[torch.Tensor, TensorDictBase]:
-    """One optimization step on ``batch``; returns the total loss and the named losses / diagnostics."""
+def train_step(loss: NSactorLoss, optimizer, batch, lr: float,
+               ctx: DistributedContext | None = None) -> tuple[torch.Tensor, TensorDictBase]:
+    """One optimization step on ``batch``; returns the total loss and the named losses / diagnostics.
+
+    ``loss`` may be the ``DistributedDataParallel`` wrapper of an ``NSactorLoss`` (see :func:`data_parallel`)."""
     for group in optimizer.param_groups:
         group["lr"] = lr
     losses = loss(batch)
     total = NSactorLoss.total(losses)
-    if not torch.isfinite(total):
+    finite = torch.isfinite(total.detach()).float().reshape(1)
+    if ctx is not None and ctx.enabled:  # every rank stops together (one rank alone in backward would hang)
+        finite = finite.to(ctx.device)
+        dist.all_reduce(finite, op=dist.ReduceOp.MIN)
+    if not bool(finite.item()):
         # stop rather than train on NaNs for the rest of the run; resume=true continues from the last checkpoint
         parts = {k: round(float(v), 3) for k, v in losses.items() if k.startswith("loss_")}
-        raise FloatingPointError(f"training diverged: total loss {float(total)} at lr {lr:g} ({parts}); lower "
+        raise FloatingPointError(f"training diverged: total loss {float(total)} at lr {lr:g} ({parts}) on this "
+                                 f"rank or another; lower "
                                  f"train.lr (LAMB's relative step) and resume from the last checkpoint")
     optimizer.zero_grad(set_to_none=True)
     total.backward()

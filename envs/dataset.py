@@ -455,10 +455,12 @@ class SE3Augmentation:
         return out
 
     def __call__(self, batch: TensorDictBase) -> TensorDictBase:
-        pos = batch[K.ACTION, K.POSITION].double().numpy().reshape(-1, 3)
-        T = self.perturbations(pos)
+        return self.apply(batch, self.perturbations(batch[K.ACTION, K.POSITION].double().numpy().reshape(-1, 3)))
+
+    def apply(self, batch: TensorDictBase, T: np.ndarray) -> TensorDictBase:
+        """Move every 3D quantity of ``batch`` by its row's world transform ``T`` (``[B, 4, 4]``)."""
         Tt = torch.from_numpy(T).float()
-        B = len(pos)
+        B = len(T)
         R, t = Tt[:, :3, :3], Tt[:, :3, 3]
         yaw = np.arctan2(T[:, 1, 0], T[:, 0, 0])
         q_yaw = np.stack([np.cos(yaw / 2), np.zeros(B), np.zeros(B), np.sin(yaw / 2)], axis=-1)
@@ -518,10 +520,11 @@ def rotation_bins_to_quaternion(bins: torch.Tensor) -> torch.Tensor:
 class DemoDataset:
     """An opened dataset: metadata, vocabularies, memory-mapped rows and a ready-to-sample replay buffer."""
 
-    def __init__(self, root, meta, data, buffer, instructions, semantics):
+    def __init__(self, root, meta, data, buffer, instructions, semantics, sampler=None, augmentation=None):
         self.root, self.meta, self.data, self.buffer = root, meta, data, buffer
         self.instructions: list[str] = instructions
         self.semantic_labels: list[str] = semantics
+        self.sampler, self.augmentation = sampler, augmentation
 
     def __len__(self) -> int:
         return self.meta.committed_rows
@@ -531,6 +534,33 @@ class DemoDataset:
 
     def sample(self, batch_size: int | None = None) -> TensorDictBase:
         return self.buffer.sample(batch_size)
+
+    def sample_shard(self, rank: int, world_size: int, batch_size: int | None = None) -> TensorDictBase:
+        """Rank ``rank``'s share of a global batch of ``batch_size`` rows (data-parallel training).
+
+        Every rank draws the same global indices and SE(3) perturbations from an identically seeded generator (a
+        few numbers per row, like ``DistributedSampler``'s shared permutation) but reads and augments only its own
+        contiguous ``batch_size / world_size`` rows from the memory-mapped storage. Concatenating the shards of all
+        ranks gives exactly ``sample(batch_size)`` of a one-process run with the same seed (tested), so a
+        P-process run computes the same training step as one process on the global batch."""
+        B = int(batch_size or self.buffer._batch_size)
+        if world_size < 1 or not 0 <= rank < world_size or B % world_size:
+            raise ValueError(f"batch_size {B} must split evenly over world_size {world_size} (rank {rank})")
+        if world_size == 1:
+            return self.sample(B)
+        index, _ = self.sampler.sample(self.buffer._storage, B)
+        lo, hi = rank * B // world_size, (rank + 1) * B // world_size
+        T = None
+        if self.augmentation is not None:
+            positions = self.data[K.ACTION, K.POSITION][index].double().numpy().reshape(-1, 3)
+            T = self.augmentation.perturbations(positions)[lo:hi]
+        local = index[lo:hi]
+        batch = self.data[local].clone()
+        batch = InstructionText(self.instructions)(batch)
+        if T is not None:
+            batch = self.augmentation.apply(batch, T)
+        batch.set("index", local)
+        return batch
 
 
 def load_demos(root: str | os.PathLike, *, batch_size: int | None = None, task_uniform: bool = True,
@@ -589,7 +619,7 @@ def load_demos(root: str | os.PathLike, *, batch_size: int | None = None, task_u
     buffer = TensorDictReplayBuffer(storage=TensorStorage(data), sampler=sampler, batch_size=batch_size,
                                     transform=_Chain(InstructionText(instructions), augmentation),
                                     generator=generator)
-    return DemoDataset(root, meta, data, buffer, instructions, semantics)
+    return DemoDataset(root, meta, data, buffer, instructions, semantics, sampler, augmentation)
 
 
 __all__ = [

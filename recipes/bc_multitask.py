@@ -4,6 +4,7 @@
     python recipes/bc_multitask.py model.predictor=none             # GNFactor-like ablation
     python recipes/bc_multitask.py demos_per_task=2 train.steps=20 eval.episodes_per_task=2 out=/tmp/smoke
     python recipes/bc_multitask.py resume=true out=runs/bc_multitask # continue a killed run
+    torchrun --nproc_per_node=2 recipes/bc_multitask.py train.distributed=true threads=1   # DDP (README)
 
 The run folder (``out``) receives ``checkpoints/`` (atomic, every ``train.checkpoint_every`` steps and at the
 end), ``logs/`` (TorchRL logger), ``eval.json`` (final checkpoint), ``results.md`` (Tables I-III), the bar
@@ -26,7 +27,9 @@ from nsactor.agents.reporting import bar_chart, read_csv_logger, results_markdow
 from nsactor.agents.rerun_viz import RerunEpisodeLogger, rerun_mode, show_recordings
 from nsactor.agents.training import (
     build_agent,
+    data_parallel,
     dataset_for_training,
+    init_distributed,
     learning_rate,
     load_policy,
     load_training_checkpoint,
@@ -86,18 +89,25 @@ def evaluate(checkpoint: Path, cfg: DictConfig, tasks: list[str], episodes: int,
 @hydra.main(config_path=".", config_name="bc_multitask", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     t_start = time.perf_counter()
+    ctx = init_distributed(bool(cfg.train.distributed), str(cfg.train.device))
     torch.set_num_threads(int(cfg.threads))
-    torch.manual_seed(int(cfg.seed))
+    torch.manual_seed(int(cfg.seed))  # the same on every rank: identical initial weights, identical data draws
     out = Path(cfg.out)
     (out / "checkpoints").mkdir(parents=True, exist_ok=True)
     last = out / "checkpoints" / "last.pt"
     tasks = resolve_tasks(cfg.tasks)
     timings = {}
 
+    # Rank 0 collects the demos and pretrains the tokenizer; the other ranks then open what it wrote.
+    if not ctx.is_main:
+        ctx.barrier()
     dataset = make_buffer(cfg, tasks)
     timings["data_s"] = time.perf_counter() - t_start
     model_cfg, actor, loss, tok_info = make_model(cfg, dataset, out)
     timings["tokenizer_s"] = time.perf_counter() - t_start - timings["data_s"]
+    if ctx.is_main:
+        ctx.barrier()
+    loss.to(ctx.device)
     optimizer = make_optimizer(cfg.train, loss)
     generator = dataset.buffer._sampler.generator if hasattr(dataset.buffer._sampler, "generator") else None
 
@@ -110,38 +120,47 @@ def main(cfg: DictConfig) -> None:
         set_rng_state(ckpt["rng"])
         if generator is not None and ckpt["sampler_rng"] is not None:
             generator.set_state(ckpt["sampler_rng"])
-        print(f"resumed from {last} at step {step}")
+        if ctx.is_main:
+            print(f"resumed from {last} at step {step}")
+    model = data_parallel(loss, ctx)  # DistributedDataParallel in a torchrun run, else the loss itself
     logger = None
-    if cfg.logger.backend:
+    if cfg.logger.backend and ctx.is_main:
         logger = get_logger(cfg.logger.backend, logger_name=str(out / "logs"), experiment_name="train",
                             wandb_kwargs={"project": cfg.logger.project})
         if step == 0:
             logger.log_hparams(OmegaConf.to_container(cfg, resolve=True))
 
     def checkpoint(path: Path):
-        save_training_checkpoint(path, loss=loss, optimizer=optimizer, step=step, cfg=model_cfg, run_cfg=cfg,
-                                 sampler_generator=generator, metrics=metrics)
+        if ctx.is_main:  # rank 0 alone writes; every rank holds the same weights and sampler state
+            save_training_checkpoint(path, loss=loss, optimizer=optimizer, step=step, cfg=model_cfg, run_cfg=cfg,
+                                     sampler_generator=generator, metrics=metrics)
 
-    print(f"NSactor ({cfg.model.preset}, predictor={cfg.model.predictor}): {count_parameters(actor):,} parameters, "
-          f"{len(dataset):,} transitions of {len(tasks)} tasks")
+    if ctx.is_main:
+        print(f"NSactor ({cfg.model.preset}, predictor={cfg.model.predictor}): {count_parameters(actor):,} "
+              f"parameters, {len(dataset):,} transitions of {len(tasks)} tasks"
+              + (f"; {ctx.world_size} processes, {int(cfg.train.batch_size) // ctx.world_size} rows each of the "
+                 f"global batch {int(cfg.train.batch_size)}" if ctx.enabled else ""))
     loss.train()
     t_train = time.perf_counter()
-    bar = tqdm(total=int(cfg.train.steps), initial=step, desc="train", disable=not cfg.progress)
+    step0 = step
+    bar = tqdm(total=int(cfg.train.steps), initial=step, desc="train", disable=not (cfg.progress and ctx.is_main))
     steps = int(cfg.train.steps)
     while step < steps:
-        total, losses = train_step(loss, optimizer, dataset.sample(), learning_rate(cfg.train, step, step / steps))
+        batch = dataset.sample_shard(ctx.rank, ctx.world_size, int(cfg.train.batch_size)).to(ctx.device)
+        total, losses = train_step(model, optimizer, batch, learning_rate(cfg.train, step, step / steps), ctx)
         step += 1
         bar.update(1)
         if step % int(cfg.train.log_every) == 0 or step == int(cfg.train.steps):
-            scalars = {k: float(v) for k, v in losses.items()} | {"loss": float(total),
-                                                                "lr": optimizer.param_groups[0]["lr"]}
+            losses = ctx.mean(losses.set("loss", total))  # the global batch's losses, on every rank
+            scalars = {k: float(v) for k, v in losses.items()} | {"lr": optimizer.param_groups[0]["lr"]}
             metrics["train"] = scalars
             bar.set_postfix(loss=f"{scalars['loss']:.3f}", acc_trans=f"{scalars['acc_trans']:.2f}")
             if logger is not None:
                 logger.log_metrics({f"train/{k}": v for k, v in scalars.items()}, step=step)
         if step % int(cfg.train.checkpoint_every) == 0 or step == int(cfg.train.steps):
             checkpoint(last)
-        if int(cfg.train.eval_every) and step % int(cfg.train.eval_every) == 0 and step < int(cfg.train.steps):
+        if int(cfg.train.eval_every) and step % int(cfg.train.eval_every) == 0 and step < int(cfg.train.steps) \
+                and ctx.is_main:
             path = out / "checkpoints" / f"step_{step}.pt"
             checkpoint(path)
             res = evaluate(path, cfg, tasks, int(cfg.train.eval_episodes), None, "off")
@@ -153,8 +172,15 @@ def main(cfg: DictConfig) -> None:
                 logger.log_metrics({"eval/mean_success": res["mean_success"]}, step=step)
     bar.close()
     timings["train_s"] = time.perf_counter() - t_train
+    timings["train_samples_per_second"] = (step - step0) * int(cfg.train.batch_size) / max(timings["train_s"], 1e-9)
+    timings["processes"] = ctx.world_size
     final = out / "checkpoints" / "final.pt"
     checkpoint(final)
+    ctx.barrier()
+    if not ctx.is_main:  # rank 0 alone evaluates and reports
+        ctx.close()
+        return
+    ctx.close()
 
     t_eval = time.perf_counter()
     if int(cfg.eval.episodes_per_task) > 0:

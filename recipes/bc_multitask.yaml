@@ -35,7 +35,9 @@ model:                        # -> nsactor.agents.training.model_config
 
 train:                        # -> the training loop
   steps: 10000                # ~0.21 s per step on 2 cores: ~35 min, the recipe within 60 min (docs/design.md)
-  batch_size: 8
+  batch_size: 8               # the global batch: split evenly over the processes of a distributed run
+  distributed: false          # true under torchrun: DistributedDataParallel (gloo on CPU, nccl on CUDA)
+  device: cpu                 # cpu | cuda (cuda:LOCAL_RANK per process in a distributed run)
   optimizer: lamb             # lamb (PerAct, GNFactor, the paper) | adamw
   lr: 5.0e-3                  # LAMB: a relative step per layer; 2e-2 (the probes' rate) diverged at step ~2000 of 10k
   lr_schedule: cosine         # constant (PerAct) | cosine
