@@ -1,7 +1,9 @@
-"""Parallel demo collection: the scripted expert runs as a TorchRL policy over a TorchRL ``AsyncEnvPool``.
+"""Parallel demo collection: the scripted expert (a TorchRL policy) runs whole demos in worker processes.
 
-Each worker is a :class:`~nsactor.envs.multitask.MultiTaskEnv` (every task, built lazily), so workers are spawned
-once for the whole collection. Episode ``i`` of task ``t`` uses ``episode_seeds(seed, t, ...)[i]``; a run into an
+Each worker is a process with a :class:`~nsactor.envs.multitask.MultiTaskEnv` (every task, built lazily), spawned
+once for the whole collection; it records one complete demo per job (:func:`record_demo`) and sends its rows back
+once, in shared memory, so the driver only commits (engine ``local``; engine ``ray`` runs the same function in Ray
+actors, see ``ray_engine.py``). Episode ``i`` of task ``t`` uses ``episode_seeds(seed, t, ...)[i]``; a run into an
 existing folder collects only the indices that are not committed yet. Demos that do not end in success are
 discarded, as RLBench does, and the next index is tried.
 """
@@ -9,6 +11,7 @@ discarded, as RLBench does, and the next index is tried.
 from __future__ import annotations
 
 import functools
+import queue
 import signal
 import sys
 import time
@@ -17,7 +20,6 @@ from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.envs import AsyncEnvPool
 from torchrl.envs.utils import step_mdp
 from tqdm import tqdm
 
@@ -143,12 +145,6 @@ def _die_with_parent() -> None:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
 
 
-def _worker_env(tasks: list[str], env_kwargs: dict) -> MultiTaskEnv:
-    """Env factory run inside each pool worker."""
-    _die_with_parent()
-    return MultiTaskEnv(tasks, **env_kwargs)
-
-
 class CollectionRun:
     """What both engines share: the writer, the job list (task, index, seed), commits and the stats.
 
@@ -267,76 +263,83 @@ def collect_demos(cfg: CollectionConfig) -> dict:
     run = CollectionRun(cfg)
     if run.total == 0:
         return run.close()
-    spec = run.spec
-    make = functools.partial(_worker_env, list(cfg.tasks), env_kwargs_of(cfg))
-    # Each worker runs its own episodes at its own pace (an AsyncEnvPool, not a lock-stepped ParallelEnv): keyframe
-    # and reset times differ by task and a lock-step batch waits for its slowest member (measured: 2 lock-stepped
-    # workers gave 1.16x one worker). One worker is a subprocess too, so W=1 and W=2 do the same work per demo.
-    env = AsyncEnvPool([make] * cfg.workers, backend="multiprocessing", stack="lazy", exchange="queue")
-    policy = ExpertPolicy()
+    ctx = torch.multiprocessing.get_context("spawn")
+    results = ctx.Queue()
     W = cfg.workers
+
+    def spawn(w):
+        jobs = ctx.Queue()
+        proc = ctx.Process(target=_demo_worker, args=(w, list(cfg.tasks), env_kwargs_of(cfg), run.spec, jobs, results),
+                           daemon=True)
+        proc.start()
+        return proc, jobs
+
+    # Two demos queued per worker, so it starts the next one while the driver commits the last.
+    depth = 2
+    workers = [spawn(w) for w in range(W)]
+    held: list[list] = [[] for _ in range(W)]  # jobs handed to each worker, oldest first
+
+    def submit(w):
+        while len(held[w]) < depth:
+            job = run.next_job()
+            if job is None:
+                return
+            held[w].append(job)
+            workers[w][1].put(job)
+
     with run:
         try:
-            def send_reset(w):
-                t, _, s = assigned[w]
-                env.async_reset_send(TensorDict({K.TASK_ID: torch.tensor([[task_id(t)]]),
-                                                 K.EPISODE_SEED: torch.tensor([[s]])}, batch_size=[1]), env_index=[w])
-
-            def send_step(w, obs):
-                env.async_step_send(policy(obs).unsqueeze(0), env_index=[w])
-
-            def received(kind):
-                recv = env.async_reset_recv if kind == "reset" else env.async_step_recv
-                try:
-                    batch = recv(min_get=1, timeout=0)
-                except TimeoutError:
-                    return []
-                idx = batch.get("env_index")
-                idx = idx.tolist() if hasattr(idx, "tolist") else list(idx)
-                return [(int(w), batch[j]) for j, w in enumerate(idx)]
-
-            assigned = [run.next_job() for _ in range(W)]
-            pending = {}  # worker -> "reset" | "step"
             for w in range(W):
-                if assigned[w] is not None:
-                    send_reset(w)
-                    pending[w] = "reset"
-            instructions = [""] * W
-            rows: list[list[TensorDict]] = [[] for _ in range(W)]
-            while pending:
-                events = [(w, td, "reset") for w, td in received("reset")] if "reset" in pending.values() else []
-                if "step" in pending.values():
-                    events += [(w, td, "step") for w, td in received("step")]
-                if not events:
-                    time.sleep(0.002)
+                submit(w)
+            while any(held):
+                try:
+                    kind, w, payload = results.get(timeout=1.0)
+                except queue.Empty:
+                    for w, (proc, _) in enumerate(workers):
+                        if not proc.is_alive() and held[w]:
+                            # died mid-demo: nothing of its demos was committed; redo them on a new worker
+                            run.redo(held[w])
+                            held[w] = []
+                            workers[w] = spawn(w)
+                            submit(w)
                     continue
-                for w, td, kind in events:
-                    del pending[w]
-                    if kind == "reset":
-                        run.worker_ready()
-                        # strings stay out of the stored rows (the memmap storage keeps only the first string)
-                        instructions[w] = str(td.get_non_tensor(K.INSTRUCTION))
-                        send_step(w, td.exclude(*_STRINGS))
-                        pending[w] = "step"
-                        continue
-                    out_w = td.exclude(*_STRINGS)
-                    nxt = out_w["next"]
-                    rows[w] += _rows_for_step(out_w, out_w[K.ACTION], nxt, spec)
-                    finished = bool(nxt[K.DONE]) or not bool(nxt[K.EXPERT, K.EXPERT_VALID])
-                    if not finished:
-                        send_step(w, step_mdp(out_w))
-                        pending[w] = "step"
-                        continue
-                    run.finish(assigned[w], torch.stack(rows[w]), bool(nxt[K.SUCCESS]), int(out_w[K.VARIATION]),
-                               instructions[w])
-                    rows[w] = []
-                    assigned[w] = run.next_job()
-                    if assigned[w] is not None:
-                        send_reset(w)
-                        pending[w] = "reset"
+                if kind == "ready":
+                    run.worker_ready()
+                elif kind == "error":
+                    raise RuntimeError(f"collection worker {w} failed:\n{payload}")
+                else:
+                    job, rows, success, variation, instruction = payload
+                    held[w].remove(job)
+                    run.finish(job, rows, success, variation, instruction)
+                    del rows  # release the worker's shared memory
+                    submit(w)
         finally:
-            env.close()
+            for _, jobs in workers:
+                jobs.put(None)
+            for proc, _ in workers:
+                proc.join(timeout=10)
+                if proc.is_alive():
+                    proc.kill()
     return run.close()
+
+
+def _demo_worker(w: int, tasks: list[str], env_kwargs: dict, spec: DatasetSpec, jobs, results) -> None:
+    """A local collection worker: records whole demos and sends each back once, in shared memory."""
+    _die_with_parent()
+    try:
+        torch.set_num_threads(1)
+        env = MultiTaskEnv(tasks, **env_kwargs)
+        policy = ExpertPolicy()
+        results.put(("ready", w, None))
+        while (job := jobs.get()) is not None:
+            with torch.no_grad():
+                rows, success, variation, instruction = record_demo(env, policy, job[0], job[2], spec)
+            results.put(("done", w, (job, rows, success, variation, instruction)))
+        env.close()
+    except Exception:  # noqa: BLE001 - reported to the driver, which fails loudly
+        import traceback
+
+        results.put(("error", w, traceback.format_exc()))
 
 
 @functools.cache
