@@ -8,6 +8,8 @@ so outcomes do not depend on the number of workers.
 
 A worker that crashes or exceeds ``episode_timeout`` seconds on one episode is killed and restarted; that episode is
 counted as a failure and reported (``"error"`` field), and the evaluation still finishes.
+
+``engine="ray"`` runs the same :func:`run_episode` in Ray actors (``ray_engine.py``), on this machine or a cluster.
 """
 
 from __future__ import annotations

@@ -243,3 +243,21 @@ def test_sample_is_a_tensordict(dataset):
     b = load_demos(dataset, batch_size=4, seed=0).sample()
     assert isinstance(b, TensorDict) or hasattr(b, "batch_size")
     assert b[K.CAMERAS, "front", K.DEPTH].dtype == torch.float16
+
+
+@pytest.mark.parametrize("task_uniform", [True, False])
+def test_rank_shards_concatenate_to_the_one_process_batch(dataset, task_uniform):
+    """Data-parallel sampling: the shards of all ranks are exactly the one-process batch (indices, SE(3))."""
+    def opened():
+        return load_demos(dataset, batch_size=6, task_uniform=task_uniform, se3_augmentation=True, seed=11,
+                          keyframes_only=True, verify=False)
+
+    one, ranks = opened(), [opened() for _ in range(3)]
+    for _ in range(3):
+        full = one.sample()
+        shards = torch.cat([ranks[r].sample_shard(r, 3) for r in range(3)])
+        assert list(full["instruction"]) == list(shards["instruction"])
+        for key in full.exclude("instruction").keys(True, True):
+            assert torch.equal(full[key], shards[key]), key
+    with pytest.raises(ValueError, match="split evenly"):
+        ranks[0].sample_shard(0, 4)

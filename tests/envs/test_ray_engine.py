@@ -2,6 +2,7 @@
 and survive a killed worker."""
 
 import functools
+import json
 import os
 import shutil
 import signal
@@ -193,6 +194,21 @@ def test_killed_ray_eval_worker_is_replaced_and_its_episode_counted_as_failed(cl
     assert not failed["success"] and "crash" in failed["error"]
     assert all(r["success"] for k, r in eps.items() if k != ("phone_on_base", 1))
     assert res["worker_restarts"] == 1
+
+
+def test_training_recipe_collects_and_evaluates_on_ray(cluster, tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "recipes/bc_multitask.py", f"tasks=[{','.join(TASKS)}]", "demos_per_task=1",
+                           "data.image_size=64", "data.nerf_views=2", "data.nerf_image_size=16", "data.augment_every=0",
+                           f"data.dir={tmp_path / 'demos'}", "data.engine=ray", "eval.engine=ray",
+                           f"ray.address={cluster}", "tokenizer.pretrain_steps=2", "tokenizer.batch_size=2",
+                           "train.batch_size=2", "train.steps=2", "train.eval_every=0", "eval.episodes_per_task=1",
+                           "eval.generalization_episodes=0", "progress=false", f"out={out}"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert json.loads((tmp_path / "demos" / "collect_stats.json").read_text())["engine"] == "ray"
+    ev = json.loads((out / "eval.json").read_text())
+    assert len(ev["episodes"]) == 2 and not ev["failed_by_error"]
 
 
 def test_unreachable_address_fails_fast_and_names_it(tmp_path):
