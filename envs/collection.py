@@ -39,7 +39,7 @@ from .geometry import quat_to_discrete_euler
 from .multitask import MultiTaskEnv
 from .registry import task_id
 from .seeding import episode_seeds
-from .utils import atomic_write_json, check_engine
+from .utils import atomic_write_json, check_engine, limit_worker_threads
 
 
 @dataclass
@@ -199,6 +199,13 @@ class CollectionRun:
             self.overall.close()
         return False
 
+    def prepare(self) -> None:
+        """Build the semantic label lists of the tasks still to collect (one scene build each, a few tenths of a
+        second) while the workers start, instead of at each task's first commit, where the workers wait on it."""
+        for t, n in self.remaining.items():
+            if n > 0:
+                semantic_labels(t)
+
     def worker_ready(self) -> None:
         if not self._ready:  # throughput counts once a worker is up
             self.t_ready, self._ready = time.perf_counter(), True
@@ -278,6 +285,7 @@ def collect_demos(cfg: CollectionConfig) -> dict:
     depth = 2
     workers = [spawn(w) for w in range(W)]
     held: list[list] = [[] for _ in range(W)]  # jobs handed to each worker, oldest first
+    run.prepare()
 
     def submit(w):
         while len(held[w]) < depth:
@@ -327,7 +335,7 @@ def _demo_worker(w: int, tasks: list[str], env_kwargs: dict, spec: DatasetSpec, 
     """A local collection worker: records whole demos and sends each back once, in shared memory."""
     _die_with_parent()
     try:
-        torch.set_num_threads(1)
+        limit_worker_threads(1)
         env = MultiTaskEnv(tasks, **env_kwargs)
         policy = ExpertPolicy()
         results.put(("ready", w, None))

@@ -27,7 +27,7 @@ from tensordict import TensorDict
 
 from . import keys as K
 from .seeding import episode_seeds
-from .utils import check_engine
+from .utils import check_engine, limit_worker_threads
 
 
 @dataclass
@@ -61,7 +61,7 @@ class EpisodeResult:
 def make_worker_state(policy_factory, tasks, env_kwargs, max_keyframes, threads):
     """The policy and the env one evaluation worker holds (a local process or a Ray actor)."""
     os.environ.setdefault("MUJOCO_GL", "egl")
-    torch.set_num_threads(threads)
+    limit_worker_threads(threads)
     from .multitask import MultiTaskEnv
 
     policy = policy_factory()

@@ -30,6 +30,7 @@ from tqdm import tqdm
 
 from .collection import CollectionConfig, CollectionRun, env_kwargs_of, record_demo
 from .evaluation import EpisodeResult, EvalConfig, episode_jobs, make_worker_state, run_episode, summarize
+from .utils import limit_worker_threads
 
 CONNECT_TIMEOUT_S = 30.0  # reaching the head's port; the whole refusal stays well within 60 s
 
@@ -85,7 +86,7 @@ class DemoWorker:
         from .experts import ExpertPolicy
         from .multitask import MultiTaskEnv
 
-        torch.set_num_threads(1)
+        limit_worker_threads(1)
         self.env = MultiTaskEnv(list(tasks), **env_kwargs)
         self.policy = ExpertPolicy()
         self.spec = spec
@@ -111,6 +112,7 @@ def collect_demos_ray(cfg: CollectionConfig) -> dict:
         return DemoWorker.options(**ACTOR_OPTIONS).remote(list(cfg.tasks), env_kwargs, spec_ref)
 
     actors = [spawn() for _ in range(cfg.workers)]
+    run.prepare()
     inflight: dict = {}  # future -> (worker slot, job)
     # two jobs queued per actor, so it starts the next demo while the driver commits the last one
     depth = 2
