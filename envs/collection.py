@@ -57,7 +57,7 @@ class CollectionConfig:
     max_keyframes: int = 25
     max_attempts_per_demo: int = 3  # candidate seeds tried per requested demo before giving up on a task
     progress: bool = True
-    engine: str = "local"  # local: an AsyncEnvPool of processes | ray: Ray actors (one machine or a cluster)
+    engine: str = "local"  # local: worker processes on this machine | ray: Ray actors (one machine or a cluster)
     ray_address: str | None = None  # engine=ray: a running cluster's head "HOST:PORT"; None starts a local Ray
 
 

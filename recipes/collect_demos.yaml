@@ -12,7 +12,7 @@ nerf_image_size: 128
 augment_every: 0        # PerAct demo augmentation: every n-th dense frame (PerAct: 10); 0 = off
 max_keyframes: 25
 progress: true
-engine: local           # local (an AsyncEnvPool of processes on this machine) | ray (Ray actors, one per worker)
+engine: local           # local (worker processes on this machine) | ray (Ray actors, one per worker)
 ray:
   address: null         # engine=ray: a running cluster's head HOST:PORT; null starts a local Ray instance
 
