@@ -121,14 +121,18 @@ class CachedLanguageEncoder:
     def encode(self, texts: list[str]) -> torch.Tensor:
         """Embed ``texts``; returns a new float32 CPU tensor ``[len(texts), dim]``."""
         texts = _check_texts(texts)
-        missing = [t for t in dict.fromkeys(texts) if t not in self._cache]
-        if missing:
+        # One string per encoder call: a batched call pads to the longest string and changes the matmul shapes, so
+        # an embedding would depend (in the last bits) on which strings were encoded with it first; measured: that
+        # made a resumed data-parallel run differ from an uninterrupted one. Strings are few and encoded once.
+        for t in dict.fromkeys(texts):
+            if t in self._cache:
+                continue
             with torch.no_grad():
-                emb = self._encode_uncached(missing).detach().float().cpu()
-            if emb.shape != (len(missing), self.dim):
-                raise RuntimeError(f"encoder returned {tuple(emb.shape)}, expected {(len(missing), self.dim)}")
-            self._cache.update({t: emb[i].clone() for i, t in enumerate(missing)})
-            self.num_encoded += len(missing)
+                emb = self._encode_uncached([t]).detach().float().cpu()
+            if emb.shape != (1, self.dim):
+                raise RuntimeError(f"encoder returned {tuple(emb.shape)} for one string, expected {(1, self.dim)}")
+            self._cache[t] = emb[0].clone()
+            self.num_encoded += 1
         if not texts:
             return torch.zeros(0, self.dim)
         return torch.stack([self._cache[t] for t in texts])

@@ -43,6 +43,10 @@ def cluster():
     port = _free_port()
     common = ["--num-cpus=1", "--object-store-memory=200000000", "--disable-usage-stats"]
     env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
+    # Recent Ray starts clusters with token authentication on: every node and this driver read the token from
+    # ~/.ray/auth_token (what `ray.init()` writes for a local instance); make one if this machine has none yet.
+    # Older Ray has no such command and no token: the failed call is harmless.
+    subprocess.run([RAY_BIN, "get-auth-token", "--generate"], capture_output=True, env=env, timeout=120)
     subprocess.run([RAY_BIN, "start", "--head", f"--port={port}", "--node-ip-address=127.0.0.1",
                     "--include-dashboard=false", *common], check=True, capture_output=True, env=env, timeout=120)
     address = f"127.0.0.1:{port}"

@@ -54,6 +54,17 @@ def test_minilm_encodes_offline_and_caches(minilm, no_network):
         minilm.encode("a single string")
 
 
+def test_minilm_embedding_does_not_depend_on_the_strings_encoded_with_it(no_network):
+    """Bitwise: a string's vector is the same whichever strings came in the same call (a resumed run meets its
+    instructions in other batches than the run it continues)."""
+    texts = ["put the phone on the base", "slide the block to the green target and then stop there", "turn tap"]
+    first = MiniLMLanguageEncoder()
+    together = first.encode(texts)
+    for i, t in enumerate(texts):
+        alone = MiniLMLanguageEncoder().encode([t])[0]
+        assert torch.equal(alone, together[i]), t
+
+
 class _FakeEncoder:
     """Deterministic stand-in: one-hot rows, so lookups are checkable exactly."""
 
