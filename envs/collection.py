@@ -331,6 +331,16 @@ def collect_demos(cfg: CollectionConfig) -> dict:
     return run.close()
 
 
+def _packed(rows: TensorDictBase, dtypes: dict) -> TensorDictBase:
+    """The demo's rows at their stored dtypes, every field in one shared-memory block: the queue then passes one
+    file descriptor per demo instead of one per field (about 25), and the driver converts nothing."""
+    rows = rows.apply(lambda x: x)  # a new structure; set() below does not touch the caller's
+    for key, dtype in dtypes.items():
+        if key in rows.keys(True, True):
+            rows.set(key, rows.get(key).to(dtype))
+    return rows.consolidate(share_memory=True)
+
+
 def _demo_worker(w: int, tasks: list[str], env_kwargs: dict, spec: DatasetSpec, jobs, results) -> None:
     """A local collection worker: records whole demos and sends each back once, in shared memory."""
     _die_with_parent()
@@ -338,10 +348,12 @@ def _demo_worker(w: int, tasks: list[str], env_kwargs: dict, spec: DatasetSpec, 
         limit_worker_threads(1)
         env = MultiTaskEnv(tasks, **env_kwargs)
         policy = ExpertPolicy()
+        dtypes = {k: v.dtype for k, v in spec.row_template().items(True, True)}
         results.put(("ready", w, None))
         while (job := jobs.get()) is not None:
             with torch.no_grad():
                 rows, success, variation, instruction = record_demo(env, policy, job[0], job[2], spec)
+                rows = _packed(rows, dtypes)
             results.put(("done", w, (job, rows, success, variation, instruction)))
         env.close()
     except Exception:  # noqa: BLE001 - reported to the driver, which fails loudly

@@ -29,12 +29,13 @@ Each row holds (shapes per row; ``C`` cameras, ``V`` views):
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import shutil
 import time
 import zlib
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
@@ -165,7 +166,13 @@ class Metadata:
     created: str = field(default_factory=lambda: time.strftime("%Y-%m-%d %H:%M:%S"))
 
     def to_json(self) -> dict:
-        d = asdict(self)
+        # episodes hold plain scalars: a shallow copy each (asdict's deep recursion over hundreds of episodes was
+        # the larger part of a commit's metadata write)
+        d = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            d[f.name] = (asdict(v) if f.name == "spec" else [dict(vars(e)) for e in v] if f.name == "episodes"
+                         else copy.deepcopy(v))
         d["spec"]["cameras"] = list(self.spec.cameras)
         d["tasks"] = sorted({e.task for e in self.episodes})
         d["demos_per_task"] = {t: sum(e.task == t for e in self.episodes) for t in d["tasks"]}
@@ -202,6 +209,7 @@ class Vocabulary:
         self.path = Path(path)
         self.items: list[str] = json.loads(self.path.read_text()) if self.path.exists() else []
         self._index = {s: i for i, s in enumerate(self.items)}
+        self._saved = len(self.items) if self.path.exists() else -1
 
     def id(self, s: str) -> int:
         if s not in self._index:
@@ -210,7 +218,10 @@ class Vocabulary:
         return self._index[s]
 
     def save(self) -> None:
-        atomic_write_json(self.path, self.items)
+        """Write the table if it grew since the last save (it only ever grows, so the file is then current)."""
+        if self._saved != len(self.items):
+            atomic_write_json(self.path, self.items)
+            self._saved = len(self.items)
 
 
 def read_metadata(root: str | os.PathLike) -> Metadata:
@@ -289,6 +300,7 @@ class DemoWriter:
         if collection:
             self.meta.collection.update(collection)
         self._template = self.meta.spec.row_template()  # keys and dtypes of a row (read only)
+        self._fds: dict[str, int] = {}  # storage file of each field, opened for pwrite
 
     # ---------------------------------------------------------------------------------------
     def committed(self) -> dict[str, set[int]]:
@@ -314,6 +326,7 @@ class DemoWriter:
         shutil.rmtree(old)
         self.meta.capacity = int(capacity)
         self._commit_metadata()
+        self.close()  # the file descriptors point at the old files
         self.data = TensorDict.load_memmap(self.root / STORAGE)
         self.storage = TensorStorage(self.data, max_size=capacity)
 
@@ -332,19 +345,23 @@ class DemoWriter:
         episode_id = len(self.meta.episodes)
         rows[EPISODE_ID] = torch.full((n, 1), episode_id, dtype=torch.int64)
         if K.NERF in rows.keys() and K.SEMANTIC in rows[K.NERF].keys():
-            lut = torch.tensor([self.semantics.id(s) for s in semantic_labels] + [-1], dtype=torch.int16)
-            sem = rows[K.NERF, K.SEMANTIC].long()
-            rows[K.NERF, K.SEMANTIC] = lut[torch.where(sem < 0, len(semantic_labels), sem)]
+            # task-local label ids (-1 = background) -> this dataset's vocabulary ids; -1 indexes the appended -1
+            lut = np.array([self.semantics.id(s) for s in semantic_labels] + [-1], dtype=np.int16)
+            sem = rows[K.NERF, K.SEMANTIC].numpy()
+            if sem.size and not -1 <= int(sem.min()) <= int(sem.max()) < len(semantic_labels):
+                raise ValueError(f"semantic ids of the {task} demo span [{int(sem.min())}, {int(sem.max())}], "
+                                 f"expected [-1, {len(semantic_labels) - 1}] for its {len(semantic_labels)} labels")
+            rows[K.NERF, K.SEMANTIC] = torch.from_numpy(lut[sem])
         template = self._template
         rows = rows.select(*template.keys(True, True), strict=True)
         for name in _leaf_names(template):
-            rows.set(_key(name), rows.get(_key(name)).to(template.get(_key(name)).dtype))
+            rows.set(_key(name), rows.get(_key(name)).to(template.get(_key(name)).dtype).contiguous())
         if self.data is None:
             self.storage.set(torch.arange(start, start + n), rows)
             self.data = self.storage._storage  # memmap created by LazyMemmapStorage on its first write
         else:
-            # a contiguous slice copy (memcpy per field), about 3x faster than the storage's indexed write
-            self.data[start:start + n].update_(rows)
+            for name in _leaf_names(template):
+                self._pwrite(name, rows.get(_key(name)), start)
         for name in _leaf_names(template):
             self.meta.checksums[name] = _crc(rows.get(_key(name)), self.meta.checksums.get(name, 0))
         ep = Episode(episode_id, task, int(index), int(seed), int(variation), instruction, start, n,
@@ -357,6 +374,29 @@ class DemoWriter:
         self._commit_metadata()
         return ep
 
+    def _pwrite(self, name: str, src: torch.Tensor, start: int) -> None:
+        """Write rows ``start..`` of field ``name`` with pwrite(2). The memory-mapped view sees them at once (one page
+        cache); unlike a copy through the mapping, whole pages written by a system call are not zero-filled first
+        and take no page fault each (measured: the slice copy cost the driver about 50 ms per 11 MB demo)."""
+        fd = self._fds.get(name)
+        if fd is None:
+            fd = self._fds[name] = os.open(self.data.get(_key(name)).filename, os.O_RDWR)
+        buf = memoryview(src.view(torch.uint8).numpy()).cast("B")
+        offset = start * (buf.nbytes // src.shape[0])
+        while buf.nbytes:
+            k = os.pwrite(fd, buf, offset)
+            buf, offset = buf[k:], offset + k
+
+    def close(self) -> None:
+        """Close the storage files opened for writing (committed data is already flushed)."""
+        for fd in self._fds.values():
+            os.close(fd)
+        self._fds = {}
+
+    def __del__(self):
+        if hasattr(self, "_fds"):
+            self.close()
+
     def _commit_metadata(self) -> None:
         self._flush()
         atomic_write_json(self.root / METADATA, self.meta.to_json())
@@ -368,6 +408,8 @@ class DemoWriter:
             mm = getattr(leaf, "_memmap_array", None) or getattr(leaf, "_array", None)
             if mm is not None and hasattr(mm, "flush"):
                 mm.flush()
+        for fd in self._fds.values():  # rows written with pwrite (msync covers them on Linux; this is explicit)
+            os.fdatasync(fd)
 
 
 # =========================================================================================

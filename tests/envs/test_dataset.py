@@ -187,6 +187,41 @@ def _synthetic(tmp_path, counts):
     return tmp_path / "syn"
 
 
+def test_writer_stores_every_byte_and_maps_semantic_ids(tmp_path):
+    """Random rows through the writer's three paths (the first demo creates the memmap, later ones are written with
+    pwrite, one grows the storage) read back bitwise, with task-local semantic ids mapped to the vocabulary's."""
+    spec = DatasetSpec(cameras=("front",), image_size=8, nerf_views=2, nerf_image_size=4)
+    g = torch.Generator().manual_seed(0)
+    w = DemoWriter(tmp_path / "w", spec, capacity=4)
+    demos = []
+    for d, (n, labels) in enumerate([(2, ["table", "cup"]), (3, ["cup", "plate", "table"]), (4, ["plate"])]):
+        rows = spec.row_template().expand(n).clone()
+        for key, leaf in rows.items(True, True):
+            if leaf.dtype.is_floating_point:
+                rows.set(key, torch.randn(leaf.shape, generator=g).to(leaf.dtype))
+            elif leaf.dtype != torch.bool:
+                rows.set(key, torch.randint(0, 100, leaf.shape, generator=g).to(leaf.dtype))
+        rows[(K.NERF, K.SEMANTIC)] = torch.randint(-1, len(labels), rows[(K.NERF, K.SEMANTIC)].shape, generator=g,
+                                                   dtype=torch.int16)
+        demos.append((rows.clone(), labels))
+        w.add_demo(rows, "t", d, d, 0, f"instruction {d}", labels)
+    assert read_metadata(tmp_path / "w").capacity >= 9  # grew past 4 rows
+    ds = load_demos(tmp_path / "w", task_uniform=False)  # checksums verified
+    for ep, (rows, labels) in zip(ds.meta.episodes, demos, strict=True):
+        got = ds.data[ep.start: ep.start + ep.rows]
+        for key in rows.keys(True, True):
+            if key in ((K.NERF, K.SEMANTIC), INSTRUCTION_ID, EPISODE_ID):
+                continue
+            assert torch.equal(got.get(key), rows.get(key)), key
+        local = rows[(K.NERF, K.SEMANTIC)].long()
+        want = torch.tensor([ds.semantic_labels.index(s) for s in labels] + [-1])[local]  # -1 indexes the last
+        assert torch.equal(got[(K.NERF, K.SEMANTIC)].long(), want)
+    bad = demos[0][0].clone()
+    bad[(K.NERF, K.SEMANTIC)][0, 0, 0, 0] = 2
+    with pytest.raises(ValueError, match=r"span \[-1, 2\], expected \[-1, 1\]"):
+        w.add_demo(bad, "t", 9, 9, 0, "instruction 0", ["table", "cup"])
+
+
 def test_task_uniform_sampling_within_5_percent(tmp_path):
     root = _synthetic(tmp_path, [40, 200, 1000])  # very unbalanced
     ds = load_demos(root, batch_size=100, task_uniform=True, seed=0)
