@@ -341,8 +341,8 @@ def train_step(loss: NSactorLoss, optimizer, batch, lr: float,
         # stop rather than train on NaNs for the rest of the run; resume=true continues from the last checkpoint
         parts = {k: round(float(v), 3) for k, v in losses.items() if k.startswith("loss_")}
         raise FloatingPointError(f"training diverged: total loss {float(total)} at lr {lr:g} ({parts}) on this "
-                                 f"rank or another; lower "
-                                 f"train.lr (LAMB's relative step) and resume from the last checkpoint")
+                                 f"rank or another; lower train.lr (LAMB's relative step) and resume from the last "
+                                 f"checkpoint")
     optimizer.zero_grad(set_to_none=True)
     total.backward()
     optimizer.step()

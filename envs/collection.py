@@ -120,7 +120,8 @@ _STRINGS = (K.INSTRUCTION, K.TASK, ("next", K.INSTRUCTION), ("next", K.TASK), "e
 def record_demo(env: MultiTaskEnv, policy, task: str, seed: int, spec: DatasetSpec):
     """Run the expert on one seeded scene in this process; returns ``(rows, success, variation, instruction)``.
 
-    The same rows as the pooled local engine produces for that scene (the Ray engine's workers run this)."""
+    What every collection worker runs (local processes and Ray actors). The rows already have their stored dtypes
+    (depth float16, semantics int16): workers convert, ship about half the bytes, and the driver only writes them."""
     td = env.reset(TensorDict({K.TASK_ID: torch.tensor([task_id(task)]), K.EPISODE_SEED: torch.tensor([seed])},
                               batch_size=[]))
     instruction = str(td.get_non_tensor(K.INSTRUCTION))
@@ -131,7 +132,11 @@ def record_demo(env: MultiTaskEnv, policy, task: str, seed: int, spec: DatasetSp
         nxt = out["next"]
         rows += _rows_for_step(out, out[K.ACTION], nxt, spec)
         if bool(nxt[K.DONE]) or not bool(nxt[K.EXPERT, K.EXPERT_VALID]):
-            return torch.stack(rows), bool(nxt[K.SUCCESS]), int(out[K.VARIATION]), instruction
+            stored = torch.stack(rows)
+            for key, leaf in spec.row_template().items(True, True):
+                if key in stored.keys(True, True):
+                    stored.set(key, stored.get(key).to(leaf.dtype))
+            return stored, bool(nxt[K.SUCCESS]), int(out[K.VARIATION]), instruction
         obs = step_mdp(out)
 
 
@@ -214,7 +219,6 @@ class CollectionRun:
         """The next candidate of a task that still needs more demos than are being recorded. Never more jobs of a
         task run at once than it misses, so the committed indices are the first successful candidates in order,
         however many workers there are and whichever finishes first."""
-        self.jobs = deque(j for j in self.jobs if self.remaining[j[0]] > 0)
         for k, job in enumerate(self.jobs):
             t = job[0]
             if self.remaining[t] - self.outstanding[t] > 0:
@@ -319,7 +323,7 @@ def collect_demos(cfg: CollectionConfig) -> dict:
                     job, rows, success, variation, instruction = payload
                     held[w].remove(job)
                     run.finish(job, rows, success, variation, instruction)
-                    del rows  # release the worker's shared memory
+                    del rows, payload  # release the worker's shared memory
                     submit(w)
         finally:
             for _, jobs in workers:
@@ -331,16 +335,6 @@ def collect_demos(cfg: CollectionConfig) -> dict:
     return run.close()
 
 
-def _packed(rows: TensorDictBase, dtypes: dict) -> TensorDictBase:
-    """The demo's rows at their stored dtypes, every field in one shared-memory block: the queue then passes one
-    file descriptor per demo instead of one per field (about 25), and the driver converts nothing."""
-    rows = rows.apply(lambda x: x)  # a new structure; set() below does not touch the caller's
-    for key, dtype in dtypes.items():
-        if key in rows.keys(True, True):
-            rows.set(key, rows.get(key).to(dtype))
-    return rows.consolidate(share_memory=True)
-
-
 def _demo_worker(w: int, tasks: list[str], env_kwargs: dict, spec: DatasetSpec, jobs, results) -> None:
     """A local collection worker: records whole demos and sends each back once, in shared memory."""
     _die_with_parent()
@@ -348,12 +342,12 @@ def _demo_worker(w: int, tasks: list[str], env_kwargs: dict, spec: DatasetSpec, 
         limit_worker_threads(1)
         env = MultiTaskEnv(tasks, **env_kwargs)
         policy = ExpertPolicy()
-        dtypes = {k: v.dtype for k, v in spec.row_template().items(True, True)}
         results.put(("ready", w, None))
         while (job := jobs.get()) is not None:
             with torch.no_grad():
                 rows, success, variation, instruction = record_demo(env, policy, job[0], job[2], spec)
-                rows = _packed(rows, dtypes)
+            # every field in one shared-memory block: the queue passes one file descriptor per demo, not ~25
+            rows = rows.consolidate(share_memory=True)
             results.put(("done", w, (job, rows, success, variation, instruction)))
         env.close()
     except Exception:  # noqa: BLE001 - reported to the driver, which fails loudly

@@ -6,14 +6,14 @@ Layout of a dataset folder ``DIR``::
                             package version, per-field checksums of the committed rows
     DIR/instructions.json   instruction vocabulary (the stored ``instruction_id`` indexes it)
     DIR/semantics.json      semantic label vocabulary of the neural-field views
-    DIR/storage/            the ``LazyMemmapStorage`` memmap files (TensorDict layout, one row per transition)
+    DIR/storage/            one memory-mapped file per field (TensorDict memmap layout, one row per transition)
     DIR/collect_stats.json  written by each collection run
 
 Commit protocol: a demo's rows are written after the committed rows, then ``metadata.json`` (the only place the
 number of committed rows is read from) is replaced atomically. A process killed at any point leaves a valid
 dataset: rows past the committed count are ignored and overwritten by the next run.
 
-Strings never go into the storage (``LazyMemmapStorage`` keeps only the first string of a non-tensor field):
+Strings never go into the storage (a memory-mapped TensorDict keeps only the first string of a non-tensor field):
 instructions are stored as ids into ``instructions.json``; tasks as their registry ``task_id`` (names in the
 metadata). Images are compact: RGB uint8, depth float16 (1 mm resolution at 1-2 m), semantics int16.
 
@@ -42,7 +42,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer, TensorStorage
+from torchrl.data import TensorDictReplayBuffer, TensorStorage
 from torchrl.data.replay_buffers.samplers import RandomSampler, Sampler
 
 from . import keys as K
@@ -281,26 +281,24 @@ class DemoWriter:
         self.root.mkdir(parents=True, exist_ok=True)
         self.instructions = Vocabulary(self.root / INSTRUCTIONS)
         self.semantics = Vocabulary(self.root / SEMANTICS)
+        self._fds: dict[str, int] = {}  # storage file path -> descriptor opened for pwrite / fdatasync
         if (self.root / METADATA).exists():
             self.meta = read_metadata(self.root)
             if asdict(self.meta.spec) != asdict(spec) | {"cameras": tuple(spec.cameras)}:
                 raise DatasetError(f"{self.root / METADATA}: existing dataset was collected with {self.meta.spec}, "
                                    f"this run asks for {spec}; use another folder")
             self.data = _open_storage(self.root, self.meta, verify=True)
-            self.storage = TensorStorage(self.data, max_size=self.meta.capacity)
-            if capacity > self.meta.capacity:
-                self._grow(capacity)
         else:
             if (self.root / STORAGE).exists():  # storage files from a run killed before its first commit
                 shutil.rmtree(self.root / STORAGE)
             self.meta = Metadata(SCHEMA_VERSION, package_version(), spec, int(capacity), collection=collection or {})
-            self.storage = LazyMemmapStorage(int(capacity), scratch_dir=self.root / STORAGE, existsok=True,
-                                             auto_cleanup=False)
-            self.data = None
+            self.data = self._create_storage(self.root / STORAGE, int(capacity))
+        self._template = self.meta.spec.row_template()  # keys and dtypes of a row (read only)
+        self._names = _leaf_names(self._template)
+        if capacity > self.meta.capacity:
+            self._grow(capacity)
         if collection:
             self.meta.collection.update(collection)
-        self._template = self.meta.spec.row_template()  # keys and dtypes of a row (read only)
-        self._fds: dict[str, int] = {}  # storage file of each field, opened for pwrite
 
     # ---------------------------------------------------------------------------------------
     def committed(self) -> dict[str, set[int]]:
@@ -309,26 +307,30 @@ class DemoWriter:
             out.setdefault(e.task, set()).add(e.index)
         return out
 
+    def _create_storage(self, folder: Path, capacity: int) -> TensorDict:
+        """Empty memory-mapped files for ``capacity`` rows (sparse: nothing is written until rows are)."""
+        return self.meta.spec.row_template().expand(capacity).memmap_like(prefix=folder)
+
     def _grow(self, capacity: int) -> None:
         """Copy the committed rows into a larger storage and swap it in (atomic at the folder rename)."""
         tmp = self.root / (STORAGE + ".grow")
         if tmp.exists():
             shutil.rmtree(tmp)
-        new = self.meta.spec.row_template().expand(capacity).memmap_like(prefix=tmp)
+        new = self._create_storage(tmp, capacity)
         n = self.meta.committed_rows
-        if n:
-            new[:n] = self.data[:n]
+        for name in self._names:  # the committed rows, on disk before the swap
+            self._pwrite(new, name, self.data.get(_key(name))[:n], 0)
+        self._flush()
+        self.close()  # the descriptors point at files about to be renamed or removed
         old = self.root / (STORAGE + ".old")
         if old.exists():
             shutil.rmtree(old)
         os.replace(self.root / STORAGE, old)
         os.replace(tmp, self.root / STORAGE)
         shutil.rmtree(old)
+        self.data = TensorDict.load_memmap(self.root / STORAGE)
         self.meta.capacity = int(capacity)
         self._commit_metadata()
-        self.close()  # the file descriptors point at the old files
-        self.data = TensorDict.load_memmap(self.root / STORAGE)
-        self.storage = TensorStorage(self.data, max_size=capacity)
 
     def add_demo(self, rows: TensorDictBase, task: str, index: int, seed: int, variation: int,
                  instruction: str, semantic_labels: list[str]) -> Episode:
@@ -352,18 +354,11 @@ class DemoWriter:
                 raise ValueError(f"semantic ids of the {task} demo span [{int(sem.min())}, {int(sem.max())}], "
                                  f"expected [-1, {len(semantic_labels) - 1}] for its {len(semantic_labels)} labels")
             rows[K.NERF, K.SEMANTIC] = torch.from_numpy(lut[sem])
-        template = self._template
-        rows = rows.select(*template.keys(True, True), strict=True)
-        for name in _leaf_names(template):
-            rows.set(_key(name), rows.get(_key(name)).to(template.get(_key(name)).dtype).contiguous())
-        if self.data is None:
-            self.storage.set(torch.arange(start, start + n), rows)
-            self.data = self.storage._storage  # memmap created by LazyMemmapStorage on its first write
-        else:
-            for name in _leaf_names(template):
-                self._pwrite(name, rows.get(_key(name)), start)
-        for name in _leaf_names(template):
-            self.meta.checksums[name] = _crc(rows.get(_key(name)), self.meta.checksums.get(name, 0))
+        rows = rows.select(*self._template.keys(True, True), strict=True)
+        for name in self._names:
+            src = rows.get(_key(name)).to(self._template.get(_key(name)).dtype).contiguous()
+            self._pwrite(self.data, name, src, start)
+            self.meta.checksums[name] = _crc(src, self.meta.checksums.get(name, 0))
         ep = Episode(episode_id, task, int(index), int(seed), int(variation), instruction, start, n,
                      int(rows[IS_KEYFRAME].sum()))
         self.meta.episodes.append(ep)
@@ -374,15 +369,17 @@ class DemoWriter:
         self._commit_metadata()
         return ep
 
-    def _pwrite(self, name: str, src: torch.Tensor, start: int) -> None:
-        """Write rows ``start..`` of field ``name`` with pwrite(2). The memory-mapped view sees them at once (one page
-        cache); unlike a copy through the mapping, whole pages written by a system call are not zero-filled first
-        and take no page fault each (measured: the slice copy cost the driver about 50 ms per 11 MB demo)."""
-        fd = self._fds.get(name)
+    def _pwrite(self, storage: TensorDict, name: str, src: torch.Tensor, start: int) -> None:
+        """Write ``src`` as rows ``start..`` of field ``name`` of ``storage`` with pwrite(2). The memory-mapped view
+        sees them at once (one page cache); unlike a copy through the mapping, whole pages written by a system call
+        are not zero-filled first and take no page fault each (measured: the slice copy cost the driver about 50 ms
+        per 11 MB demo)."""
+        path = storage.get(_key(name)).filename
+        fd = self._fds.get(path)
         if fd is None:
-            fd = self._fds[name] = os.open(self.data.get(_key(name)).filename, os.O_RDWR)
+            fd = self._fds[path] = os.open(path, os.O_RDWR)
         buf = memoryview(src.view(torch.uint8).numpy()).cast("B")
-        offset = start * (buf.nbytes // src.shape[0])
+        offset = start * (buf.nbytes // max(src.shape[0], 1))
         while buf.nbytes:
             k = os.pwrite(fd, buf, offset)
             buf, offset = buf[k:], offset + k
@@ -402,13 +399,8 @@ class DemoWriter:
         atomic_write_json(self.root / METADATA, self.meta.to_json())
 
     def _flush(self) -> None:
-        if self.data is None:
-            return
-        for leaf in self.data.values(True, True):
-            mm = getattr(leaf, "_memmap_array", None) or getattr(leaf, "_array", None)
-            if mm is not None and hasattr(mm, "flush"):
-                mm.flush()
-        for fd in self._fds.values():  # rows written with pwrite (msync covers them on Linux; this is explicit)
+        """Every row written so far on disk (all of them go through the descriptors of ``_pwrite``)."""
+        for fd in self._fds.values():
             os.fdatasync(fd)
 
 

@@ -143,10 +143,10 @@ def collect_demos_ray(cfg: CollectionConfig) -> dict:
                     except RayActorError:
                         # The worker died mid-demo. Nothing of its demos was committed (the driver commits only
                         # complete demos): run them again first, on a new actor.
-                        lost = [job] + [j2 for f, (w2, j2) in list(inflight.items()) if w2 == w]
-                        for f in [f for f, (w2, _) in inflight.items() if w2 == w]:
+                        queued = {f: j2 for f, (w2, j2) in inflight.items() if w2 == w}
+                        for f in queued:
                             del inflight[f]
-                        run.redo(lost)
+                        run.redo([job, *queued.values()])
                         actors[w] = spawn()
                         ready.append(actors[w].ready.remote())
                         for _ in range(depth):

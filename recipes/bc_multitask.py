@@ -177,10 +177,9 @@ def main(cfg: DictConfig) -> None:
     final = out / "checkpoints" / "final.pt"
     checkpoint(final)
     ctx.barrier()
-    if not ctx.is_main:  # rank 0 alone evaluates and reports
-        ctx.close()
-        return
     ctx.close()
+    if not ctx.is_main:  # rank 0 alone evaluates and reports
+        return
 
     t_eval = time.perf_counter()
     if int(cfg.eval.episodes_per_task) > 0:

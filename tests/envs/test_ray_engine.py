@@ -12,16 +12,17 @@ import sys
 import time
 from pathlib import Path
 
+import fixed_policy
 import psutil
 import pytest
 import torch
+from fixed_policy import FixedPose
 from nsactor.envs import keys as K
 from nsactor.envs.collection import CollectionConfig, collect_demos
 from nsactor.envs.dataset import EPISODE_ID, INSTRUCTION_ID, load_demos, read_metadata
 from nsactor.envs.evaluation import EvalConfig, evaluate_policy
 from nsactor.envs.experts import ExpertPolicy, oracle_mix_factory
 from nsactor.envs.seeding import episode_seeds
-from tensordict.nn import TensorDictModuleBase
 
 ray = pytest.importorskip("ray")
 
@@ -55,8 +56,9 @@ def cluster():
                        check=True, capture_output=True, env=env, timeout=120)
         ray.init(address=address)
         assert len([n for n in ray.nodes() if n["Alive"]]) == 2
-        # the test's own policy classes travel to the workers by value (this file is not an installed module)
+        # the tests' own policy classes travel to the workers by value (these files are not an installed module)
         ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+        ray.cloudpickle.register_pickle_by_value(fixed_policy)
         yield address
     finally:
         ray.shutdown()
@@ -141,20 +143,6 @@ def test_killed_ray_worker_loses_nothing_and_its_demo_is_redone(cluster, local_d
     meta = read_metadata(out)
     assert [(e.task, e.index) for e in meta.episodes][: len(committed)] == committed  # nothing committed was lost
     _assert_same_demos(_demos(local_demos), _demos(out))  # and the killed worker's demo was redone
-
-
-class FixedPose(TensorDictModuleBase):
-    """Always one reachable pose, gripper open: with oracle fields from the expert, some episodes succeed."""
-
-    in_keys = [K.PROPRIO]
-    out_keys = [(K.ACTION, f) for f in K.ACTION_FIELDS]
-
-    def forward(self, td):
-        td.set((K.ACTION, K.POSITION), torch.tensor([0.3, 0.0, 1.2]))
-        td.set((K.ACTION, K.QUATERNION), torch.tensor([0.0, 1.0, 0.0, 0.0]))
-        td.set((K.ACTION, K.GRIPPER_OPEN), torch.ones(1, dtype=torch.int64))
-        td.set((K.ACTION, K.IGNORE_COLLISIONS), torch.zeros(1, dtype=torch.int64))
-        return td
 
 
 class CrashingExpert(ExpertPolicy):
