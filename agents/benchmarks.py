@@ -21,8 +21,8 @@ import torch
 from nsactor.envs import keys as K
 from nsactor.envs import make_env
 from nsactor.envs.benchmarks import time_call
-from nsactor.envs.dataset import EPISODE_ID, INSTRUCTION_ID, IS_KEYFRAME, NERF_VALID, ROT_BINS
 from nsactor.envs.geometry import quat_to_discrete_euler
+from nsactor.envs.keys import EPISODE_ID, INSTRUCTION_ID, IS_KEYFRAME, NERF_VALID, ROT_BINS
 from nsactor.modules.teachers import SemanticLabelTeacher
 from tensordict import TensorDict
 from torch.utils.flop_counter import FlopCounterMode

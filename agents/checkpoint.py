@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from nsactor.envs.utils import atomic_write_bytes
+from nsactor.envs.data.io import atomic_write_bytes
 
 FORMAT_VERSION = 1
 

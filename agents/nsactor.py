@@ -44,8 +44,8 @@ from dataclasses import asdict, dataclass, field, replace
 import torch
 import torch.nn.functional as F
 from nsactor.envs import keys as K
-from nsactor.envs.dataset import NERF_VALID, ROT_BINS
 from nsactor.envs.geometry import discrete_euler_to_quat, quat_to_discrete_euler
+from nsactor.envs.keys import NERF_VALID, ROT_BINS
 from nsactor.modules.condenser import CondenserConfig, DimensionCondenser, DimensionExpander, birds_eye_view
 from nsactor.modules.conventions import NUM_ROTATION_BINS, ROTATION_RESOLUTION_DEG, SCENE_BOUNDS
 from nsactor.modules.feature_field import FeatureField, FeatureFieldConfig, gather_pixels, sample_rays
@@ -676,7 +676,7 @@ class NSactorLoss(LossModule):
                    if key not in tensordict.keys(include_nested=True)]
         if missing:
             raise KeyError(f"NSactorLoss needs the action labels {missing}; demo batches from "
-                           f"nsactor.envs.dataset.load_demos carry them")
+                           f"nsactor.envs.data.load_demos carry them")
         position = tensordict.get(k.position).float()
         rot_label = tensordict.get(k.rot_bins).long()
         open_label = tensordict.get(k.gripper_open).reshape(-1).long()

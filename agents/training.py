@@ -21,9 +21,16 @@ import torch
 import torch.distributed as dist
 from nsactor.envs import keys as K
 from nsactor.envs import registered_tasks
-from nsactor.envs.collection import CollectionConfig, collect_demos
-from nsactor.envs.dataset import INSTRUCTION_ID, DatasetError, SE3AugmentationConfig, load_demos, read_metadata
+from nsactor.envs.data import (
+    CollectionConfig,
+    DatasetError,
+    SE3AugmentationConfig,
+    collect_demos,
+    load_demos,
+    read_metadata,
+)
 from nsactor.envs.geometry import quat_to_euler_xyz_deg
+from nsactor.envs.keys import INSTRUCTION_ID
 from nsactor.modules.condenser import birds_eye_view
 from nsactor.modules.teachers import MiniLMLanguageEncoder, SemanticLabelTeacher
 from nsactor.modules.voxelizer import Voxelizer

@@ -8,7 +8,7 @@ import mujoco
 import numpy as np
 
 from .geometry import quat_multiply
-from .task import Keyframe
+from .sim.task import Keyframe
 
 
 def random_reachable_goals(env, n: int, rng: np.random.Generator, max_tries: int = 20) -> list[Keyframe]:

@@ -20,15 +20,15 @@ from torchrl.data import Bounded, BoundedContinuous, Categorical, Composite, Non
 from torchrl.envs import EnvBase
 
 from . import keys as K
-from .arena import POLICY_CAMERAS, ROBOT_BASE_POS, ArenaConfig, build_arena, nerf_ring
-from .execution import ExecutionConfig, KeyframeExecutor, Outcome
 from .geometry import SCENE_BOUNDS
-from .ik import PandaIK
-from .props import yaw_quat
-from .rendering import MultiCameraRenderer, depth_to_points
-from .robot import FINGER_MAX, HOME_QPOS, NAMES, build_panda
-from .sim import ROBOT_PREFIX, Sim
-from .task import Keyframe, Task
+from .sim.arena import POLICY_CAMERAS, ROBOT_BASE_POS, ArenaConfig, build_arena, nerf_ring
+from .sim.execution import ExecutionConfig, KeyframeExecutor, Outcome
+from .sim.ik import PandaIK
+from .sim.props import yaw_quat
+from .sim.rendering import MultiCameraRenderer, depth_to_points
+from .sim.robot import FINGER_MAX, HOME_QPOS, NAMES, build_panda
+from .sim.scene import ROBOT_PREFIX, Sim
+from .sim.task import Keyframe, Task
 
 _CAMERA_MJCF_NAME = {"wrist": ROBOT_PREFIX + NAMES.wrist_camera}
 # Distal robot geoms checked by the collision-aware planner (the proximal links cannot reach the table).
@@ -65,7 +65,7 @@ class PandaKeyframeEnv(EnvBase):
     """A keyframe-action MuJoCo task env.
 
     Args:
-        task: a :class:`~nsactor.envs.task.Task` instance (use :func:`nsactor.envs.make_env` for names).
+        task: a :class:`~nsactor.envs.sim.task.Task` instance (use :func:`nsactor.envs.make_env` for names).
         image_size: height = width of every camera image (RLBench: 128).
         cameras: policy cameras to render (subset of ``front, left_shoulder, right_shoulder, wrist``).
         nerf_views: number of extra neural-field views (0 disables them; 19 in the paper's simulation).

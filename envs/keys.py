@@ -1,4 +1,4 @@
-"""TensorDict keys, defined once for the whole project.
+"""TensorDict keys, defined once for the whole project (env, dataset rows).
 
 Everything that reads or writes a tensordict imports its keys from here (environment outputs,
 dataset entries, actor and loss inputs). Shapes below are per environment (batch dims omitted);
@@ -68,6 +68,13 @@ GOAL_ROT_ERROR = "goal_rot_error"    # float32 [1], degrees between reached TCP 
 # each paired (by the dataset writer) with the keyframe that was executing.
 AUGMENT = "augment"          # composite [S slots]: (AUGMENT, CAMERAS, ...), PROPRIO, EE_POSE, JOINT_POSITIONS
 AUGMENT_VALID = "valid"      # bool [S]
+
+# --- dataset rows (``nsactor.envs.data``): stored next to the env keys above ---------------------
+INSTRUCTION_ID = "instruction_id"  # int64 [1], index into the dataset's instructions.json (strings are not stored)
+EPISODE_ID = "episode_id"    # int64 [1], the row's demo in the dataset's episode table
+IS_KEYFRAME = "is_keyframe"  # bool [1]; False for PerAct demo-augmentation frames
+NERF_VALID = "nerf_valid"    # bool [1]; False where the row has no extra views (augmentation frames)
+ROT_BINS = "rot_bins"        # int64 [3], (ACTION, ROT_BINS): PerAct's discretized Euler label of the action
 
 FAILURE_FLAGS = (IK_FAILED, OUT_OF_WORKSPACE, UNSTABLE, EXEC_TIMEOUT)
 ACTION_FIELDS = (POSITION, QUATERNION, GRIPPER_OPEN, IGNORE_COLLISIONS)

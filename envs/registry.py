@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterable
 
-from .task import Task
+from .sim.task import Task
 
 _REGISTRY: dict[str, Callable[[], Task]] = {}
 
@@ -23,7 +23,7 @@ def register_task(cls: type[Task]) -> type[Task]:
 def _load() -> None:
     if _REGISTRY:
         return
-    from .tasks import load_task_classes
+    from .sim.tasks import load_task_classes
 
     for cls in load_task_classes():
         register_task(cls)

@@ -22,8 +22,8 @@ Conventions:
 - Cameras: intrinsics 3x3 in pixels, extrinsics 4x4 camera-to-world in OpenCV axes (x right, y down,
   z forward), as :mod:`nsactor.envs.keys` defines. Pixel ``(y, x)`` is at image coordinates
   ``(x + pixel_offset, y + pixel_offset)``. The default 0.5 matches our renderer
-  (:func:`nsactor.envs.rendering.camera_intrinsics` puts the principal point at ``W/2, H/2`` and
-  :func:`nsactor.envs.rendering.depth_to_points` back-projects pixel centres at ``index + 0.5``); use 0
+  (:func:`nsactor.envs.sim.rendering.camera_intrinsics` puts the principal point at ``W/2, H/2`` and
+  :func:`nsactor.envs.sim.rendering.depth_to_points` back-projects pixel centres at ``index + 0.5``); use 0
   for OpenCV-style intrinsics with integer pixel centres.
 """
 

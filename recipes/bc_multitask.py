@@ -41,8 +41,8 @@ from nsactor.agents.training import (
     train_step,
 )
 from nsactor.envs import eval_only_tasks, resolve_tasks
-from nsactor.envs.evaluation import EvalConfig, evaluate_policy
-from nsactor.envs.utils import atomic_write_json
+from nsactor.envs.data import EvalConfig, evaluate_policy
+from nsactor.envs.data.io import atomic_write_json
 from omegaconf import DictConfig, OmegaConf
 from torchrl.record.loggers import get_logger
 from tqdm import tqdm

@@ -51,7 +51,7 @@ train:                        # -> the training loop
   eval_every: 5000            # intermediate evaluations (Table II best checkpoint); 0 = final only
   eval_episodes: 5            # episodes per task of the intermediate evaluations
 
-eval:                         # -> nsactor.envs.evaluation.evaluate_policy
+eval:                         # -> nsactor.envs.data.evaluation.evaluate_policy
   episodes_per_task: 25
   workers: 2
   seed: 1000                  # evaluation scenes are disjoint from the training demos' seeds

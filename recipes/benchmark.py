@@ -18,8 +18,8 @@ import numpy as np
 import torch
 from nsactor.envs import make_env, resolve_tasks
 from nsactor.envs.benchmarks import physics_steps_per_second, pose_accuracy, random_reachable_goals, time_call
+from nsactor.envs.data.io import atomic_write_json
 from nsactor.envs.seeding import episode_seeds
-from nsactor.envs.utils import atomic_write_json
 from omegaconf import DictConfig
 
 

@@ -13,9 +13,9 @@ import time
 import hydra
 import numpy as np
 from nsactor.envs import make_env, resolve_tasks
-from nsactor.envs.execution import ExecutionConfig
+from nsactor.envs.data.io import atomic_write_json
 from nsactor.envs.seeding import episode_seeds
-from nsactor.envs.utils import atomic_write_json
+from nsactor.envs.sim.execution import ExecutionConfig
 from omegaconf import DictConfig
 from tqdm import tqdm
 

@@ -6,14 +6,14 @@ Re-running into an existing DIR adds only what is missing. ``engine=ray ray.addr
 as Ray actors on a cluster (``ray.address`` unset: a local Ray instance); the dataset is the same.
 Writes ``DIR/collect_stats.json``
 (``demos``, ``workers``, ``demos_per_minute``, ``bytes_per_transition``). Open the result with
-``nsactor.envs.dataset.load_demos(DIR)``.
+``nsactor.envs.data.load_demos(DIR)``.
 """
 
 from __future__ import annotations
 
 import hydra
 from nsactor.envs import resolve_tasks
-from nsactor.envs.collection import CollectionConfig, collect_demos
+from nsactor.envs.data import CollectionConfig, collect_demos
 from omegaconf import DictConfig
 
 

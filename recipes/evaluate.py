@@ -17,9 +17,9 @@ import hydra
 from nsactor.agents.rerun_viz import RerunEpisodeLogger, rerun_mode, show_recordings
 from nsactor.agents.training import load_policy, policy_source
 from nsactor.envs import resolve_tasks
-from nsactor.envs.evaluation import EvalConfig, evaluate_policy
+from nsactor.envs.data import EvalConfig, evaluate_policy
+from nsactor.envs.data.io import atomic_write_json
 from nsactor.envs.experts import ExpertPolicy, oracle_mix_factory
-from nsactor.envs.utils import atomic_write_json
 from omegaconf import DictConfig
 
 

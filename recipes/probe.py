@@ -39,9 +39,8 @@ from nsactor.agents.training import (
     train_step,
 )
 from nsactor.envs import resolve_tasks
-from nsactor.envs.dataset import load_demos
-from nsactor.envs.evaluation import EvalConfig, evaluate_policy
-from nsactor.envs.utils import atomic_write_json
+from nsactor.envs.data import EvalConfig, evaluate_policy, load_demos
+from nsactor.envs.data.io import atomic_write_json
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 

@@ -16,9 +16,9 @@ from nsactor.agents.nsactor import (
 )
 from nsactor.envs import keys as K
 from nsactor.envs import make_env
-from nsactor.envs.collection import CollectionConfig, collect_demos
-from nsactor.envs.dataset import ROT_BINS, load_demos
+from nsactor.envs.data import CollectionConfig, collect_demos, load_demos
 from nsactor.envs.geometry import quat_to_discrete_euler
+from nsactor.envs.keys import ROT_BINS
 from nsactor.modules.q_heads import flat_to_index
 from nsactor.modules.teachers import MiniLMLanguageEncoder, SemanticLabelTeacher
 from tensordict import TensorDict

@@ -142,7 +142,7 @@ def test_principal_point_ray_is_the_optical_axis():
 
 
 def test_pixel_ray_hits_the_environments_back_projected_point():
-    from nsactor.envs.rendering import camera_intrinsics, depth_to_points
+    from nsactor.envs.sim.rendering import camera_intrinsics, depth_to_points
 
     h, w = 48, 64
     K = torch.from_numpy(camera_intrinsics(50.0, h, w))

@@ -1,0 +1,304 @@
+"""Demo datasets: crash-safe resume, integrity errors, task-uniform sampling, SE(3) augmentation, vocabularies."""
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import psutil
+import pytest
+import torch
+from nsactor.envs import keys as K
+from nsactor.envs import make_env
+from nsactor.envs.data import CollectionConfig, DatasetError, collect_demos, load_demos, read_metadata
+from nsactor.envs.data.storage import DatasetSpec, DemoWriter
+from nsactor.envs.geometry import point_to_voxel_index, quat_to_discrete_euler
+from nsactor.envs.keys import EPISODE_ID, INSTRUCTION_ID, IS_KEYFRAME, ROT_BINS
+from nsactor.envs.sim.task import Keyframe
+from tensordict import TensorDict
+
+ROOT = Path(__file__).resolve().parents[3]
+TASKS = ["phone_on_base", "slide_block_to_color_target"]
+SMALL = dict(cameras=("front",), image_size=32, nerf_views=2, nerf_image_size=16)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demos")
+    stats = collect_demos(CollectionConfig(tasks=TASKS, demos_per_task=2, out=str(out), workers=1, seed=0,
+                                           augment_every=10, progress=False, **SMALL))
+    assert stats["demos"] == 4
+    return out
+
+
+def test_collect_stats_schema(dataset):
+    stats = json.loads((dataset / "collect_stats.json").read_text())
+    assert {"demos", "workers", "demos_per_minute", "bytes_per_transition"} <= set(stats)
+    assert isinstance(stats["demos"], int) and isinstance(stats["bytes_per_transition"], int)
+    assert stats["bytes_per_transition"] == DatasetSpec(**{**SMALL, "nerf_semantics": True}).bytes_per_row()
+
+
+def test_instructions_round_trip_for_every_row(dataset):
+    ds = load_demos(dataset, task_uniform=False)
+    meta = ds.meta
+    env = {t: make_env(t, cameras=(), nerf_views=0) for t in TASKS}
+    for ep in meta.episodes:
+        rows = ds.data[ep.start: ep.start + ep.rows]
+        assert bool((rows[EPISODE_ID] == ep.episode_id).all())
+        for iid in rows[INSTRUCTION_ID].reshape(-1).tolist():
+            assert ds.instruction(iid) == ep.instruction
+        env[ep.task].reset_scene(ep.seed)
+        assert env[ep.task].instruction == ep.instruction  # the string the env gave for that scene
+    assert len(set(ds.instructions)) == len(ds.instructions)
+    # a sampled batch maps back to real strings
+    batch = load_demos(dataset, batch_size=16, seed=0).sample()
+    assert all(isinstance(ds.instruction(i), str) for i in batch[INSTRUCTION_ID].reshape(-1).tolist())
+
+
+def test_demo_augmentation_rows_pair_frames_with_the_next_keyframe(dataset):
+    ds = load_demos(dataset, task_uniform=False)
+    keyframe = ds.data[IS_KEYFRAME].reshape(-1)
+    assert bool(keyframe.any()) and bool((~keyframe).any())
+    for ep in ds.meta.episodes:
+        rows = ds.data[ep.start: ep.start + ep.rows]
+        kf = rows[IS_KEYFRAME].reshape(-1)
+        assert int(kf.sum()) == ep.keyframes
+        # an augmentation row carries the action of the keyframe row it follows
+        for i in torch.nonzero(~kf).reshape(-1).tolist():
+            j = max(k for k in range(i) if kf[k])
+            torch.testing.assert_close(rows[i][K.ACTION, K.POSITION], rows[j][K.ACTION, K.POSITION])
+
+
+def test_two_workers_write_the_bytes_one_worker_writes(dataset, tmp_path):
+    """Demos are committed in job order, not in the order workers finish them: the storage is the same file for
+    file whatever the number of workers."""
+    out = tmp_path / "w2"
+    collect_demos(CollectionConfig(tasks=TASKS, demos_per_task=2, out=str(out), workers=2, seed=0, augment_every=10,
+                                   progress=False, **SMALL))
+    files = sorted(p.relative_to(dataset) for p in (dataset / "storage").rglob("*.memmap"))
+    assert len(files) > 10
+    for f in files:
+        assert (dataset / f).read_bytes() == (out / f).read_bytes(), f
+    for f in ("instructions.json", "semantics.json"):
+        assert (dataset / f).read_text() == (out / f).read_text()
+    assert read_metadata(dataset).episodes == read_metadata(out).episodes
+
+
+def _replay(task, seed, actions):
+    env = make_env(task, cameras=(), nerf_views=0)
+    env.reset_scene(seed)
+    for a in actions:
+        env.executor.execute(Keyframe(a[K.POSITION].numpy(), a[K.QUATERNION].numpy(), int(a[K.GRIPPER_OPEN]),
+                                      int(a[K.IGNORE_COLLISIONS])))
+    ok = env.task.success(env.sim)
+    env.close()
+    return ok
+
+
+def test_killed_collection_resumes_to_exactly_the_requested_demos(tmp_path):
+    out = tmp_path / "demos"
+    cmd = [sys.executable, "recipes/collect_demos.py", f"tasks=[{','.join(TASKS)}]", "demos_per_task=3",
+           "workers=1", "seed=5", f"out={out}", "progress=false", "image_size=32", "nerf_views=2",
+           "nerf_image_size=16"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.time() + 240
+    try:
+        while time.time() < deadline:  # kill as soon as one demo is committed, before the run can finish
+            if (out / "metadata.json").exists() and read_metadata(out).committed_rows > 0:
+                break
+            if proc.poll() is not None:
+                pytest.fail(f"collection ended before it could be killed: {proc.stderr.read().decode()[-2000:]}")
+            time.sleep(0.05)
+        workers = psutil.Process(proc.pid).children(recursive=True)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    # the env workers die with the killed collector instead of lingering as orphans
+    _, alive = psutil.wait_procs(workers, timeout=15)
+    assert not alive, [p.cmdline()[-1][:80] for p in alive]
+    first = read_metadata(out)
+    assert 0 < len(first.episodes) < 6
+    done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    meta = read_metadata(out)
+    assert meta.to_json()["demos_per_task"] == {t: 3 for t in TASKS}
+    assert len({e.episode_id for e in meta.episodes}) == len(meta.episodes) == 6
+    assert len({(e.task, e.index) for e in meta.episodes}) == 6
+    assert [(e.task, e.index) for e in meta.episodes[: len(first.episodes)]] == \
+        [(e.task, e.index) for e in first.episodes]  # nothing committed before the kill was lost
+    ds = load_demos(out, task_uniform=False)
+    for ep in meta.episodes:
+        rows = ds.data[ep.start: ep.start + ep.rows]
+        actions = [rows[i][K.ACTION] for i in range(ep.rows) if bool(rows[i][IS_KEYFRAME])]
+        assert _replay(ep.task, ep.seed, actions), f"stored demo {ep} does not replay to success"
+
+
+def _copy(src, tmp_path):
+    dst = tmp_path / "copy"
+    shutil.copytree(src, dst)
+    return dst
+
+
+def test_truncated_file_is_named(dataset, tmp_path):
+    d = _copy(dataset, tmp_path)
+    f = d / "storage" / "cameras" / "front" / "rgb.memmap"
+    with open(f, "r+b") as fh:
+        fh.truncate(f.stat().st_size // 2)
+    with pytest.raises(DatasetError, match=r"rgb\.memmap: truncated"):
+        load_demos(d)
+
+
+def test_tampered_file_fails_checksum(dataset, tmp_path):
+    d = _copy(dataset, tmp_path)
+    f = d / "storage" / "action" / "position.memmap"
+    with open(f, "r+b") as fh:
+        fh.seek(4)
+        fh.write(b"\x7f\x7f\x7f\x7f")
+    with pytest.raises(DatasetError, match=r"position\.memmap: checksum mismatch"):
+        load_demos(d)
+
+
+def test_wrong_schema_version_is_named(dataset, tmp_path):
+    d = _copy(dataset, tmp_path)
+    meta = json.loads((d / "metadata.json").read_text())
+    meta["schema_version"] = 999
+    (d / "metadata.json").write_text(json.dumps(meta))
+    with pytest.raises(DatasetError, match=r"metadata\.json: schema version 999"):
+        load_demos(d)
+
+
+def test_missing_metadata_is_named(dataset, tmp_path):
+    d = _copy(dataset, tmp_path)
+    os.remove(d / "metadata.json")
+    with pytest.raises(DatasetError, match=r"metadata\.json: missing dataset metadata"):
+        load_demos(d)
+
+
+def _synthetic(tmp_path, counts):
+    """A dataset written with DemoWriter from synthetic rows (no simulation): task t gets counts[t] rows."""
+    spec = DatasetSpec(cameras=("front",), image_size=8, nerf_views=0)
+    w = DemoWriter(tmp_path / "syn", spec, capacity=sum(counts))
+    for tid, n in enumerate(counts):
+        rows = spec.row_template().expand(n).clone()
+        rows[K.TASK_ID] = torch.full((n, 1), tid)
+        rows[IS_KEYFRAME] = torch.ones(n, 1, dtype=torch.bool)
+        w.add_demo(rows, f"task{tid}", 0, 0, 0, f"instruction {tid}", [])
+    return tmp_path / "syn"
+
+
+def test_writer_stores_every_byte_and_maps_semantic_ids(tmp_path):
+    """Random rows through the writer's three paths (the first demo creates the memmap, later ones are written with
+    pwrite, one grows the storage) read back bitwise, with task-local semantic ids mapped to the vocabulary's."""
+    spec = DatasetSpec(cameras=("front",), image_size=8, nerf_views=2, nerf_image_size=4)
+    g = torch.Generator().manual_seed(0)
+    w = DemoWriter(tmp_path / "w", spec, capacity=4)
+    demos = []
+    for d, (n, labels) in enumerate([(2, ["table", "cup"]), (3, ["cup", "plate", "table"]), (4, ["plate"])]):
+        rows = spec.row_template().expand(n).clone()
+        for key, leaf in rows.items(True, True):
+            if leaf.dtype.is_floating_point:
+                rows.set(key, torch.randn(leaf.shape, generator=g).to(leaf.dtype))
+            elif leaf.dtype != torch.bool:
+                rows.set(key, torch.randint(0, 100, leaf.shape, generator=g).to(leaf.dtype))
+        rows[(K.NERF, K.SEMANTIC)] = torch.randint(-1, len(labels), rows[(K.NERF, K.SEMANTIC)].shape, generator=g,
+                                                   dtype=torch.int16)
+        demos.append((rows.clone(), labels))
+        w.add_demo(rows, "t", d, d, 0, f"instruction {d}", labels)
+    assert read_metadata(tmp_path / "w").capacity >= 9  # grew past 4 rows
+    ds = load_demos(tmp_path / "w", task_uniform=False)  # checksums verified
+    for ep, (rows, labels) in zip(ds.meta.episodes, demos, strict=True):
+        got = ds.data[ep.start: ep.start + ep.rows]
+        for key in rows.keys(True, True):
+            if key in ((K.NERF, K.SEMANTIC), INSTRUCTION_ID, EPISODE_ID):
+                continue
+            assert torch.equal(got.get(key), rows.get(key)), key
+        local = rows[(K.NERF, K.SEMANTIC)].long()
+        want = torch.tensor([ds.semantic_labels.index(s) for s in labels] + [-1])[local]  # -1 indexes the last
+        assert torch.equal(got[(K.NERF, K.SEMANTIC)].long(), want)
+    bad = demos[0][0].clone()
+    bad[(K.NERF, K.SEMANTIC)][0, 0, 0, 0] = 2
+    with pytest.raises(ValueError, match=r"span \[-1, 2\], expected \[-1, 1\]"):
+        w.add_demo(bad, "t", 9, 9, 0, "instruction 0", ["table", "cup"])
+
+
+def test_task_uniform_sampling_within_5_percent(tmp_path):
+    root = _synthetic(tmp_path, [40, 200, 1000])  # very unbalanced
+    ds = load_demos(root, batch_size=100, task_uniform=True, seed=0)
+    ids = torch.cat([ds.sample()[K.TASK_ID].reshape(-1) for _ in range(100)])  # 10k samples
+    freq = torch.bincount(ids, minlength=3).float() / len(ids)
+    assert torch.all((freq - 1 / 3).abs() <= 0.05 / 3), freq
+    plain = load_demos(root, batch_size=100, task_uniform=False, seed=0)
+    ids = torch.cat([plain.sample()[K.TASK_ID].reshape(-1) for _ in range(100)])
+    assert torch.bincount(ids, minlength=3)[2] > 0.6 * len(ids)  # without it, the big task dominates
+
+
+def test_se3_augmentation_keeps_labels_consistent_with_the_scene(dataset):
+    """The augmented action lands where the same perturbation moves the next keyframe's gripper."""
+    ds = load_demos(dataset, task_uniform=False, se3_augmentation=True, keyframes_only=True, seed=1)
+    data = ds.data
+    nxt = {}  # row -> the next keyframe row of the same episode (whose ee_pose is where the action went)
+    for ep in ds.meta.episodes:
+        idx = [i for i in range(len(data)) if int(data[i][EPISODE_ID]) == ep.episode_id]
+        for a, b in zip(idx[:-1], idx[1:], strict=True):
+            nxt[a] = b
+    rows = torch.tensor(sorted(nxt))
+    batch = ds.buffer._transform(data[rows].clone())  # the buffer's sample-time transform
+    T = batch["se3_perturbation"]
+    assert not torch.allclose(T, torch.eye(4).expand_as(T))
+    ee_next = data[torch.tensor([nxt[int(r)] for r in rows])][K.EE_POSE]
+    moved = (T[:, :3, :3] @ ee_next[:, :3, None]).squeeze(-1) + T[:, :3, 3]
+    for D in (100, 48):
+        np.testing.assert_array_equal(point_to_voxel_index(batch[K.ACTION, K.POSITION], grid_size=D),
+                                      point_to_voxel_index(batch[K.ACTION, K.POSITION].numpy(), grid_size=D))
+        close = np.abs(point_to_voxel_index(moved, grid_size=D)
+                       - point_to_voxel_index(batch[K.ACTION, K.POSITION], grid_size=D)).max(-1) == 0
+        assert close.mean() >= 0.9  # the executed TCP is within ~1 mm of the goal, rarely across a voxel face
+    yaw = torch.atan2(T[:, 1, 0], T[:, 0, 0])
+    q_yaw = torch.stack([torch.cos(yaw / 2), 0 * yaw, 0 * yaw, torch.sin(yaw / 2)], -1)
+    from nsactor.envs.geometry import quat_angle_deg, quat_multiply
+    q_next_moved = quat_multiply(q_yaw.numpy(), ee_next[:, 3:].numpy())
+    assert np.all(quat_angle_deg(q_next_moved, batch[K.ACTION, K.QUATERNION].numpy()) < 1.0)
+    np.testing.assert_array_equal(batch[K.ACTION, ROT_BINS].numpy(),
+                                  quat_to_discrete_euler(batch[K.ACTION, K.QUATERNION].numpy()))
+    # every perturbed action stays in bounds
+    from nsactor.envs.geometry import SCENE_BOUNDS, in_bounds
+    assert bool(np.all(in_bounds(batch[K.ACTION, K.POSITION].numpy(), SCENE_BOUNDS)))
+    # cameras moved rigidly with the scene
+    ext0 = data[rows][K.CAMERAS, "front", K.EXTRINSICS]
+    torch.testing.assert_close(batch[K.CAMERAS, "front", K.EXTRINSICS], T @ ext0)
+
+
+def test_writer_rejects_a_different_spec(dataset):
+    with pytest.raises(DatasetError, match="use another folder"):
+        DemoWriter(dataset, DatasetSpec(cameras=("front",), image_size=64, nerf_views=2, nerf_image_size=16), 10)
+
+
+def test_sample_is_a_tensordict(dataset):
+    b = load_demos(dataset, batch_size=4, seed=0).sample()
+    assert isinstance(b, TensorDict) or hasattr(b, "batch_size")
+    assert b[K.CAMERAS, "front", K.DEPTH].dtype == torch.float16
+
+
+@pytest.mark.parametrize("task_uniform", [True, False])
+def test_rank_shards_concatenate_to_the_one_process_batch(dataset, task_uniform):
+    """Data-parallel sampling: the shards of all ranks are exactly the one-process batch (indices, SE(3))."""
+    def opened():
+        return load_demos(dataset, batch_size=6, task_uniform=task_uniform, se3_augmentation=True, seed=11,
+                          keyframes_only=True, verify=False)
+
+    one, ranks = opened(), [opened() for _ in range(3)]
+    for _ in range(3):
+        full = one.sample()
+        shards = torch.cat([ranks[r].sample_shard(r, 3) for r in range(3)])
+        assert list(full["instruction"]) == list(shards["instruction"])
+        for key in full.exclude("instruction").keys(True, True):
+            assert torch.equal(full[key], shards[key]), key
+    with pytest.raises(ValueError, match="split evenly"):
+        ranks[0].sample_shard(0, 4)
