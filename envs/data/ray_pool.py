@@ -71,9 +71,6 @@ def connect(address: str | None = None, num_cpus: int | None = None) -> None:
 ACTOR_OPTIONS = dict(num_cpus=1, max_restarts=0)  # a dead actor is replaced by the driver, which knows its job
 
 
-ACTOR_OPTIONS = dict(num_cpus=1, max_restarts=0)  # a dead actor is replaced by the driver, which knows its job
-
-
 @ray.remote
 class RolloutActor:
     """A Ray actor holding one rollout worker (env + policy); runs one job per call, in submission order."""
@@ -162,6 +159,15 @@ class RayPool:
             try:
                 result = ray.get(fut)
             except RayActorError as err:
+                # the actor may have come up and died on its first job within this poll: say it was up first,
+                # else the driver takes the death for a failed start
+                for ready_fut in [f for f, v in self.pending_ready.items() if v == w]:
+                    if ray.wait([ready_fut], timeout=0)[0]:
+                        try:
+                            ray.get(ready_fut)
+                            events.append(("ready", w))
+                        except RayActorError:
+                            pass
                 events.append(self._actor_error(w, err))
                 self._forget(w)
                 continue
