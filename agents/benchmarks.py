@@ -1,7 +1,8 @@
 """Model measurements for ``recipes/benchmark.py suite=model`` (never enforced by timed unit tests).
 
 - parameter counts of the ``paper`` and ``cpu`` presets (all, and trainable: the tokenizer is frozen);
-- the ``cpu`` preset's training step at batch 4 (loss forward + backward + LAMB step), and its inference at
+- the ``cpu`` preset's training step at ``model.batch_size`` (8: loss forward + backward + LAMB step), the same step
+  of the ``predictor=none`` ablation (their difference is the next-scale branch's share), and the inference at
   batch 1 with and without the transformer's KV cache;
 - achieved GFLOP/s of the training step (FLOPs counted by ``torch.utils.flop_counter``) against a matmul peak
   measured in the same run;
@@ -76,21 +77,27 @@ def model_suite(cfg, seed: int = 0) -> dict:
     batch, labels = observation_batch(int(cfg.batch_size), seed=seed)
     teacher = SemanticLabelTeacher(labels, enc)
 
-    # cpu preset: training step and inference
-    cpu = NSactorConfig.cpu()
-    actor = make_actor(cpu, enc)
-    loss = make_loss(actor, teacher)
-    opt = make_optimizer(loss)
+    # cpu preset: training step and inference, and the predictor=none ablation's step (the branch's share)
+    def step_of(model_cfg):
+        a = make_actor(model_cfg, enc)
+        lo = make_loss(a, teacher)
+        o = make_optimizer(lo)
+
+        def train_step():
+            losses = lo(batch)
+            o.zero_grad()
+            NSactorLoss.total(losses).backward()
+            o.step()
+
+        return a, lo, train_step
+
+    actor, loss, train_step = step_of(NSactorConfig.cpu())
     out["params"]["cpu"] = count_parameters(loss)
     out["params_trainable"]["cpu"] = count_parameters(loss, trainable_only=True)
-
-    def train_step():
-        losses = loss(batch)
-        opt.zero_grad()
-        NSactorLoss.total(losses).backward()
-        opt.step()
-
     out["train_step_ms"] = time_call(train_step, int(cfg.repeats))
+    _, _, ablation_step = step_of(NSactorConfig.cpu(predictor="none"))
+    out["train_step_ms_predictor_none"] = time_call(ablation_step, int(cfg.repeats))
+    out["branch_share_ms"] = out["train_step_ms"] - out["train_step_ms_predictor_none"]
     with FlopCounterMode(display=False) as counter:
         train_step()
     flops = counter.get_total_flops()

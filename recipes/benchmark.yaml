@@ -10,8 +10,8 @@ sim:
   image_size: 128
   nerf_views: 19
 model:
-  batch_size: 4
-  repeats: 5
+  batch_size: 8         # the default training batch of bc_multitask
+  repeats: 10           # the median of this many timed calls (time_call)
   paper_forward: true  # one no-grad paper-preset forward at batch 1 on the CPU (tens of seconds, several GB)
 
 hydra:

@@ -120,3 +120,21 @@ def test_bad_inputs():
         QHeadsConfig(pool="mean")
     with pytest.raises(ValueError, match="grid_sizes"):
         QHeadsConfig(grid_sizes=(1,))
+
+
+def test_one_channel_conv_equals_the_convolution_it_replaces():
+    """The translation head's 3x3x3 conv to one channel (a matmul and 27 shifted sums, faster on the CPU) computes
+    F.conv3d's output and gradients within float rounding."""
+    import torch.nn.functional as F
+    from nsactor.modules.q_heads import conv3d_to_one_channel
+
+    torch.manual_seed(0)
+    x = torch.randn(3, 5, 6, 7, 4).contiguous(memory_format=torch.channels_last_3d).requires_grad_()
+    w = torch.randn(1, 5, 3, 3, 3, requires_grad=True)
+    b = torch.randn(1, requires_grad=True)
+    ref = F.conv3d(x, w, b, padding=1)[:, 0]
+    out = conv3d_to_one_channel(x, w, b)
+    torch.testing.assert_close(out, ref, atol=1e-5, rtol=1e-5)
+    g = torch.randn_like(ref)
+    for a, c in zip(torch.autograd.grad(ref, (x, w, b), g), torch.autograd.grad(out, (x, w, b), g), strict=True):
+        torch.testing.assert_close(c, a, atol=1e-4, rtol=1e-4)
