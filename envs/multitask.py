@@ -46,6 +46,10 @@ class MultiTaskEnv(EnvBase):
             self._envs[tid] = make_env(self.task_names[self._ids.index(tid)], **self._env_kwargs)
         return self._envs[tid]
 
+    def task_env(self, task: str) -> EnvBase:
+        """The ``PandaKeyframeEnv`` this env holds for ``task`` (built on first use)."""
+        return self._env(task_id(task))
+
     def rand_action(self, tensordict=None):
         return self.current.rand_action(tensordict)
 

@@ -6,17 +6,19 @@
   augmentation);
 - ``rollout.py``: the one rollout engine (seeded jobs, local worker processes or Ray actors in ``ray_pool.py``, one
   driver with the crash rules);
-- its uses: ``collection.py`` (``collect_demos``: the expert acts, rows are kept) and ``evaluation.py``
-  (``evaluate_policy``: the policy acts, outcomes are kept);
+- its uses: ``collection.py`` (``collect_demos``: the expert acts, rows are kept, optionally with DART noise;
+  ``collect_labelled_rollouts``: the policy acts, the expert labels the states still on its plan, rows are kept) and
+  ``evaluation.py`` (``evaluate_policy``: the policy acts, outcomes are kept); ``plan.py``: where a state stands on
+  the expert's plan;
 - ``keyframes.py``: PerAct's keyframe discovery on recorded trajectories; ``io.py``: atomic file writes.
 
 Nothing here is imported by the simulator (``nsactor.envs.sim``).
 """
 
-from .collection import CollectionConfig, collect_demos
+from .collection import CollectionConfig, PerturbConfig, collect_demos, collect_labelled_rollouts
 from .evaluation import EvalConfig, evaluate_policy
 from .sampling import SE3AugmentationConfig, load_demos
 from .storage import DatasetError, read_metadata
 
-__all__ = ["CollectionConfig", "DatasetError", "EvalConfig", "SE3AugmentationConfig", "collect_demos",
-           "evaluate_policy", "load_demos", "read_metadata"]
+__all__ = ["CollectionConfig", "DatasetError", "EvalConfig", "PerturbConfig", "SE3AugmentationConfig", "collect_demos",
+           "collect_labelled_rollouts", "evaluate_policy", "load_demos", "read_metadata"]

@@ -11,21 +11,23 @@ from __future__ import annotations
 
 import functools
 from collections import Counter, deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
+import numpy as np
 import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import step_mdp
 
 from .. import keys as K
 from ..experts import ExpertPolicy
-from ..geometry import quat_to_discrete_euler
+from ..geometry import SCENE_BOUNDS, quat_multiply, quat_to_discrete_euler
 from ..keys import EPISODE_ID, INSTRUCTION_ID, IS_KEYFRAME, NERF_VALID, ROT_BINS
 from ..multitask import MultiTaskEnv
 from ..registry import task_id
 from ..seeding import episode_seeds
 from ..sim.arena import STATIC_CAMERAS
 from .io import atomic_write_json
+from .plan import PlanTolerance, advance, on_plan, perturbable, reference_states, world_state
 from .rollout import EngineConfig, WorkerSpec, run_rollouts
 from .storage import DatasetSpec, DemoWriter
 
@@ -47,6 +49,77 @@ class CollectionConfig:
     progress: bool = True
     engine: str = "local"  # local: worker processes on this machine | ray: Ray actors (one machine or a cluster)
     ray_address: str | None = None  # engine=ray: a running cluster's head "HOST:PORT"; None starts a local Ray
+    perturb: PerturbConfig = field(default_factory=lambda: PerturbConfig())  # DART noise on the expert's keyframes
+    # what the episodes are (recorded in the episode table): "expert" demos, or "dagger" rows of policy rollouts
+    source: str = "expert"
+    round: int = 0  # the DAgger round that added them
+    first_index: int = 0  # episode index of the first job of each task (scene seed = episode_seeds(seed, t, ..)[i])
+    keep_all: bool = False  # commit every episode's rows, successful or not, and try no other seeds (DAgger)
+
+    def __post_init__(self):
+        if not isinstance(self.perturb, PerturbConfig):
+            self.perturb = PerturbConfig(**dict(self.perturb))
+        if self.first_index < 0 or self.round < 0:
+            raise ValueError(f"first_index and round must be >= 0, got {self.first_index}, {self.round}")
+
+
+@dataclass(frozen=True)
+class PerturbConfig:
+    """DART (Laskey et al. 2017): the expert executes noisy versions of its keyframes, and every row keeps the clean
+    keyframe of the plan as its label, so the data show the states just off the plan and the way back to it.
+
+    Only *perturbable* keyframes get noise (``plan.perturbable``: approach poses, retreats, transports of a grasped
+    object): noise on a grasp, a release or a push would change the world in a way the plan cannot recover from.
+    The position gets Gaussian noise of ``translation_m`` per axis and the orientation a rotation about a random axis
+    by a Gaussian angle of ``rotation_deg``, both clipped at two standard deviations; a noisy position outside the
+    scene bounds is drawn again. A perturbed demo is kept only if the episode still succeeds (else the next seed is
+    tried, as for any failed demo).
+    """
+
+    translation_m: float = 0.0  # standard deviation per axis, metres (0: off)
+    rotation_deg: float = 0.0  # standard deviation of the rotation angle, degrees (0: off)
+    probability: float = 1.0  # chance that an eligible (free-space) keyframe is perturbed
+
+    MAX_TRANSLATION_M = 0.1  # 2 sigma = 20 cm: beyond that the noise leaves the 1 m workspace around the task
+    MAX_ROTATION_DEG = 45.0
+
+    def __post_init__(self):
+        if not 0.0 <= self.translation_m <= self.MAX_TRANSLATION_M:
+            raise ValueError(f"perturb.translation_m={self.translation_m!r}: expected a standard deviation in "
+                             f"[0, {self.MAX_TRANSLATION_M}] m (larger noise leaves the workspace "
+                             f"{list(SCENE_BOUNDS)})")
+        if not 0.0 <= self.rotation_deg <= self.MAX_ROTATION_DEG:
+            raise ValueError(f"perturb.rotation_deg={self.rotation_deg!r}: expected a standard deviation in "
+                             f"[0, {self.MAX_ROTATION_DEG}] degrees")
+        if not 0.0 <= self.probability <= 1.0:
+            raise ValueError(f"perturb.probability={self.probability!r}: expected a value in [0, 1]")
+
+    @property
+    def active(self) -> bool:
+        return self.probability > 0 and (self.translation_m > 0 or self.rotation_deg > 0)
+
+    def apply(self, position: np.ndarray, quaternion: np.ndarray, rng: np.random.Generator):
+        """A noisy copy of one keyframe pose (position inside the scene bounds)."""
+        pos = np.asarray(position, dtype=np.float64)
+        noisy = pos
+        if self.translation_m > 0:
+            lo, hi = np.asarray(SCENE_BOUNDS[:3]), np.asarray(SCENE_BOUNDS[3:])
+            for _ in range(20):
+                cand = pos + np.clip(rng.normal(0.0, self.translation_m, 3), -2 * self.translation_m,
+                                     2 * self.translation_m)
+                if np.all(cand >= lo) and np.all(cand <= hi):
+                    noisy = cand
+                    break
+        quat = np.asarray(quaternion, dtype=np.float64)
+        if self.rotation_deg > 0:
+            axis = rng.normal(size=3)
+            axis /= np.linalg.norm(axis) + 1e-12
+            angle = np.radians(np.clip(rng.normal(0.0, self.rotation_deg), -2 * self.rotation_deg,
+                                       2 * self.rotation_deg))
+            dq = np.concatenate([[np.cos(angle / 2)], np.sin(angle / 2) * axis])
+            quat = quat_multiply(dq, quat)
+            quat = quat / np.linalg.norm(quat)
+        return noisy, quat
 
 
 def env_kwargs_of(cfg: CollectionConfig) -> dict:
@@ -60,8 +133,9 @@ def dataset_spec_of(cfg: CollectionConfig) -> DatasetSpec:
     return DatasetSpec(tuple(cfg.cameras), cfg.image_size, cfg.nerf_views, cfg.nerf_image_size, True)
 
 
-def _rows_for_step(obs: TensorDict, action: TensorDict, nxt: TensorDict, spec: DatasetSpec) -> list[TensorDict]:
-    """Dataset rows produced by one env step: the keyframe row, plus demo-augmentation rows."""
+def _rows_for_step(obs: TensorDict, action: TensorDict, nxt: TensorDict | None, spec: DatasetSpec) -> list[TensorDict]:
+    """Dataset rows of one env step: the observation with its label ``action``, plus demo-augmentation rows (the
+    dense frames in ``nxt``, if any)."""
     q = action[K.QUATERNION].double().numpy()
     act = {
         K.POSITION: action[K.POSITION].float(),
@@ -86,7 +160,7 @@ def _rows_for_step(obs: TensorDict, action: TensorDict, nxt: TensorDict, spec: D
     if spec.nerf_views:
         row[K.NERF] = obs[K.NERF].clone()
     rows = [row]
-    if K.AUGMENT in nxt.keys():
+    if nxt is not None and K.AUGMENT in nxt.keys():
         aug = nxt[K.AUGMENT]
         valid = aug.get(K.AUGMENT_VALID)
         for s in range(aug.batch_size[0]):
@@ -105,28 +179,100 @@ def _rows_for_step(obs: TensorDict, action: TensorDict, nxt: TensorDict, spec: D
 _STRINGS = (K.INSTRUCTION, K.TASK, ("next", K.INSTRUCTION), ("next", K.TASK), "env_index", ("next", "env_index"))
 
 
-def record_demo(env: MultiTaskEnv, policy, task: str, index: int, seed: int, spec: DatasetSpec):
+def _stored(rows: list[TensorDict], spec: DatasetSpec) -> TensorDict:
+    """Rows stacked at their stored dtypes (depth float16, semantics int16): workers convert, ship about half the
+    bytes, and the driver only writes them."""
+    stored = torch.stack(rows)
+    for key, leaf in spec.row_template().items(True, True):
+        if key in stored.keys(True, True):
+            stored.set(key, stored.get(key).to(leaf.dtype))
+    return stored
+
+
+def _reset(env: MultiTaskEnv, task: str, seed: int) -> TensorDict:
+    return env.reset(TensorDict({K.TASK_ID: torch.tensor([task_id(task)]), K.EPISODE_SEED: torch.tensor([seed])},
+                                batch_size=[]))
+
+
+def record_demo(env: MultiTaskEnv, policy, task: str, index: int, seed: int, spec: DatasetSpec,
+                perturb: PerturbConfig | None = None):
     """Run the expert on one seeded scene in this process; returns ``(rows, success, variation, instruction)``.
 
     What every collection worker runs (``episode_fn`` of the rollout engine; ``index`` is not needed: the scene is
-    the seed's). The rows already have their stored dtypes (depth float16, semantics int16): workers convert, ship
-    about half the bytes, and the driver only writes them."""
-    td = env.reset(TensorDict({K.TASK_ID: torch.tensor([task_id(task)]), K.EPISODE_SEED: torch.tensor([seed])},
-                              batch_size=[]))
+    the seed's). With ``perturb`` active (DART), the plan is executed once clean to find its perturbable keyframes,
+    then the demo executes noisy versions of them while every row keeps the plan's clean keyframe as its label; the
+    noise comes from the scene seed, so a demo is reproducible."""
+    eligible, rng = [], None
+    if perturb is not None and perturb.active:
+        tol = PlanTolerance()
+        eligible = perturbable(reference_states(env.task_env(task), seed), tol)
+        rng = np.random.default_rng([seed, 0xDA27])
+    td = _reset(env, task, seed)
     instruction = str(td.get_non_tensor(K.INSTRUCTION))
     obs = td.exclude(*_STRINGS)
     rows: list[TensorDict] = []
+    k = 0
     while True:
-        out = env.step(policy(obs)).exclude(*_STRINGS)
+        obs = policy(obs)
+        clean = obs[K.ACTION].clone()
+        if k < len(eligible) and eligible[k] and rng.random() < perturb.probability:
+            pos, quat = perturb.apply(clean[K.POSITION].numpy(), clean[K.QUATERNION].numpy(), rng)
+            obs[K.ACTION, K.POSITION] = torch.as_tensor(pos, dtype=torch.float32)
+            obs[K.ACTION, K.QUATERNION] = torch.as_tensor(quat, dtype=torch.float32)
+        out = env.step(obs).exclude(*_STRINGS)
         nxt = out["next"]
-        rows += _rows_for_step(out, out[K.ACTION], nxt, spec)
+        rows += _rows_for_step(out, clean, nxt, spec)
+        k += 1
         if bool(nxt[K.DONE]) or not bool(nxt[K.EXPERT, K.EXPERT_VALID]):
-            stored = torch.stack(rows)
-            for key, leaf in spec.row_template().items(True, True):
-                if key in stored.keys(True, True):
-                    stored.set(key, stored.get(key).to(leaf.dtype))
-            return stored, bool(nxt[K.SUCCESS]), int(out[K.VARIATION]), instruction
+            return _stored(rows, spec), bool(nxt[K.SUCCESS]), int(out[K.VARIATION]), instruction
         obs = step_mdp(out)
+
+
+def record_labelled_rollout(env: MultiTaskEnv, policy, task: str, index: int, seed: int, spec: DatasetSpec,
+                            tolerance: PlanTolerance | None = None, max_keyframes: int = 25):
+    """DAgger: the policy acts on one seeded scene, the expert labels every state that is still on its plan.
+
+    The plan is executed once clean to get its reference states (``plan.reference_states``); then the policy runs
+    from the same scene. The observation at plan progress ``i`` is stored with the plan's keyframe ``k_i`` as its
+    label; after each of the policy's keyframes the progress moves to ``i + 1`` when the world now matches
+    ``ref[i + 1]``, stays at ``i`` when it still matches ``ref[i]`` or when the policy missed the free keyframe
+    ``k_i`` (``plan.advance``: the label is ``k_i`` again), and the rollout stops at the first state that is off plan
+    (not stored) or when the plan is complete. Returns ``(rows, success, variation, instruction, {"observed": states
+    seen, "on_plan": states stored})``."""
+    tolerance = tolerance or PlanTolerance()
+    e = env.task_env(task)
+    refs = reference_states(e, seed)
+    plan = list(e.expert_plan)
+    td = _reset(env, task, seed)
+    instruction = str(td.get_non_tensor(K.INSTRUCTION))
+    rows: list[TensorDict] = []
+    observed, success, repeats = 0, False, {}
+    i = 0 if on_plan(world_state(e), refs[0], tolerance) else None
+    while i is not None and i < len(plan) and observed < max_keyframes:
+        observed += 1
+        kf = plan[i]
+        label = TensorDict({K.POSITION: torch.as_tensor(kf.position, dtype=torch.float32),
+                            K.QUATERNION: torch.as_tensor(kf.quaternion, dtype=torch.float32),
+                            K.GRIPPER_OPEN: torch.tensor([int(kf.gripper_open)]),
+                            K.IGNORE_COLLISIONS: torch.tensor([int(kf.ignore_collisions)])}, batch_size=[])
+        rows += _rows_for_step(td.exclude(*_STRINGS), label, None, spec)
+        out = env.step(policy(td))
+        nxt = out["next"]
+        if bool(nxt[K.SUCCESS]):
+            success = True
+            break
+        if bool(nxt[K.DONE]):
+            break
+        prev = i
+        i = advance(world_state(e), refs, i, repeats.get(i, 0), tolerance)
+        if i is None:
+            observed += 1  # the off-plan state was seen, not stored
+        elif i == prev:
+            repeats[i] = repeats.get(i, 0) + 1
+        td = nxt  # the next observation, instruction included (step_mdp drops non-tensor keys)
+    info = {"observed": observed, "on_plan": len(rows)}
+    stored = _stored(rows, spec) if rows else None
+    return stored, success, int(td[K.VARIATION]), instruction, info
 
 
 class CollectionRun:
@@ -153,20 +299,24 @@ class CollectionRun:
             "seed": cfg.seed, "augment_every": cfg.augment_every, "max_keyframes": cfg.max_keyframes,
             "cameras": {c.name: {"eye": c.eye, "target": c.target, "fovy": c.fovy} for c in STATIC_CAMERAS},
         }
+        if cfg.source == "expert":  # the demos' noise is a property of the whole dataset
+            collection["perturb"] = {k: getattr(cfg.perturb, k) for k in ("translation_m", "rotation_deg",
+                                                                          "probability")}
         self.writer = DemoWriter(cfg.out, self.spec, capacity=max(1, per_demo * cfg.demos_per_task * len(cfg.tasks)),
                                  collection=collection)
         done = self.writer.committed()
         self.failed = {t: set(v) for t, v in self.writer.meta.collection.get("failed", {}).items()}
         self.jobs: deque = deque()
         self.remaining = {}
+        first, attempts = cfg.first_index, 1 if cfg.keep_all else cfg.max_attempts_per_demo
         for t in cfg.tasks:
-            have = done.get(t, set())
+            have = {i for i in done.get(t, set()) if i >= first}
             need = cfg.demos_per_task - len(have)
             self.remaining[t] = max(need, 0)
             if need <= 0:
                 continue
-            limit = cfg.demos_per_task * cfg.max_attempts_per_demo
-            candidates = [i for i in range(limit) if i not in have and i not in self.failed.get(t, set())]
+            limit = first + cfg.demos_per_task * attempts
+            candidates = [i for i in range(first, limit) if i not in have and i not in self.failed.get(t, set())]
             seeds = episode_seeds(cfg.seed, t, limit)
             self.jobs.extend((t, i, seeds[i]) for i in candidates)
         self.order = list(self.jobs)  # the commit order
@@ -177,7 +327,8 @@ class CollectionRun:
         self.outstanding = Counter()  # jobs of each task handed to a worker and not finished
         self.stats = {"demos": 0, "workers": cfg.workers, "engine": cfg.engine, "demos_per_minute": 0.0,
                       "bytes_per_transition": self.spec.bytes_per_row(), "failed_demos": 0, "rows": 0,
-                      "worker_restarts": 0}
+                      "worker_restarts": 0, "source": cfg.source, "round": cfg.round, "successes": 0,
+                      "observed": 0, "on_plan": 0}
 
     def totals(self) -> dict[str, int]:
         return dict(self.remaining)
@@ -214,11 +365,21 @@ class CollectionRun:
         self.jobs.extendleft(reversed(list(jobs)))
 
     def finish(self, job, result) -> bool:
-        rows, success, variation, instruction = result
+        rows, success, variation, instruction = result[:4]
         t, i, _ = job
         self.outstanding[t] -= 1
-        kept = bool(success) and self.remaining[t] > 0
-        self.waiting[job] = result if kept else None
+        self.stats["successes"] += bool(success)
+        if len(result) > 4:  # labelled rollouts: how many of the states seen were on the plan
+            self.stats["observed"] += result[4]["observed"]
+            self.stats["on_plan"] += result[4]["on_plan"]
+            # kept with the dataset (written with the next commit), so a resumed round reports all of its episodes
+            rounds = self.writer.meta.collection.setdefault("rounds", {})
+            r = rounds.setdefault(str(self.cfg.round), {"episodes": 0, "observed": 0, "on_plan": 0, "successes": 0})
+            for k, v in (("episodes", 1), ("observed", result[4]["observed"]), ("on_plan", result[4]["on_plan"]),
+                         ("successes", int(bool(success)))):
+                r[k] += v
+        kept = (bool(success) or self.cfg.keep_all) and self.remaining[t] > 0
+        self.waiting[job] = result if kept and rows is not None else None
         if kept:
             self.remaining[t] -= 1  # reserved now, committed in job order
         elif not success:
@@ -237,8 +398,9 @@ class CollectionRun:
             if job in self.waiting:
                 result = self.waiting.pop(job)
                 if result is not None:
-                    rows, _, variation, instruction = result
-                    self.writer.add_demo(rows, t, i, s, variation, instruction, semantic_labels(t))
+                    rows, _, variation, instruction = result[:4]
+                    self.writer.add_demo(rows, t, i, s, variation, instruction, semantic_labels(t),
+                                         source=self.cfg.source, round=self.cfg.round)
                     self.stats["demos"] += 1
                     self.stats["rows"] += len(rows)
             elif not (self.remaining[t] == 0 and self.outstanding[t] == 0):
@@ -259,17 +421,35 @@ class CollectionRun:
         return self.stats
 
 
-def collect_demos(cfg: CollectionConfig) -> dict:
-    """Collect (or complete) ``demos_per_task`` expert demos per task into ``cfg.out``; returns the run stats."""
+def _collect(cfg: CollectionConfig, policy_factory, episode_fn) -> dict:
     if cfg.demos_per_task < 0 or cfg.workers < 1:
         raise ValueError(f"demos_per_task must be >= 0 and workers >= 1, got {cfg.demos_per_task}, {cfg.workers}")
     engine = EngineConfig(engine=cfg.engine, workers=cfg.workers, ray_address=cfg.ray_address, progress=cfg.progress)
     run = CollectionRun(cfg)
     if run.total == 0:
         return run.close()
-    spec = WorkerSpec(tuple(cfg.tasks), env_kwargs_of(cfg), ExpertPolicy,
-                      functools.partial(record_demo, spec=run.spec))
+    spec = WorkerSpec(tuple(cfg.tasks), env_kwargs_of(cfg), policy_factory,
+                      functools.partial(episode_fn, spec=run.spec))
     return run.close(run_rollouts(spec, run, engine, on_start=run.prepare))
+
+
+def collect_demos(cfg: CollectionConfig) -> dict:
+    """Collect (or complete) ``demos_per_task`` expert demos per task into ``cfg.out`` (DART noise with
+    ``cfg.perturb``); returns the run stats."""
+    return _collect(cfg, ExpertPolicy, functools.partial(record_demo, perturb=cfg.perturb))
+
+
+def collect_labelled_rollouts(cfg: CollectionConfig, policy_factory,
+                              tolerance: PlanTolerance | None = None) -> dict:
+    """DAgger: run the policy of ``policy_factory`` (picklable) on ``cfg.demos_per_task`` scenes per task, from
+    episode index ``cfg.first_index`` on, and append the expert-labelled on-plan rows of each episode to the dataset
+    at ``cfg.out`` (one atomic commit per episode, ``source="dagger"``, ``round=cfg.round``; a killed run resumes).
+    Returns the run stats, with ``on_plan_fraction`` (stored states / states seen)."""
+    cfg = replace(cfg, source="dagger", keep_all=True, perturb=PerturbConfig())
+    stats = _collect(cfg, policy_factory, functools.partial(record_labelled_rollout, tolerance=tolerance,
+                                                            max_keyframes=cfg.max_keyframes))
+    stats["on_plan_fraction"] = stats["on_plan"] / max(stats["observed"], 1)
+    return stats
 
 
 @functools.cache

@@ -136,6 +136,8 @@ class Episode:
     start: int  # first row
     rows: int
     keyframes: int
+    source: str = "expert"  # "expert" (a demo) or "dagger" (expert-labelled states of a policy rollout)
+    round: int = 0  # the DAgger round that added it
 
 
 @dataclass
@@ -318,7 +320,7 @@ class DemoWriter:
         self._commit_metadata()
 
     def add_demo(self, rows: TensorDictBase, task: str, index: int, seed: int, variation: int,
-                 instruction: str, semantic_labels: list[str]) -> Episode:
+                 instruction: str, semantic_labels: list[str], source: str = "expert", round: int = 0) -> Episode:
         """Write one complete demo (rows in order) and commit it."""
         n = rows.batch_size[0]
         start = self.meta.committed_rows
@@ -345,7 +347,7 @@ class DemoWriter:
             self._pwrite(self.data, name, src, start)
             self.meta.checksums[name] = _crc(src, self.meta.checksums.get(name, 0))
         ep = Episode(episode_id, task, int(index), int(seed), int(variation), instruction, start, n,
-                     int(rows[IS_KEYFRAME].sum()))
+                     int(rows[IS_KEYFRAME].sum()), str(source), int(round))
         self.meta.episodes.append(ep)
         self.meta.committed_rows = start + n
         # vocabularies first: a committed row never points at an id missing from them
