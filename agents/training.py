@@ -13,7 +13,8 @@ import hashlib
 import json
 import math
 import os
-from dataclasses import dataclass, field
+import time
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -24,11 +25,14 @@ from nsactor.envs import registered_tasks
 from nsactor.envs.data import (
     CollectionConfig,
     DatasetError,
+    PerturbConfig,
     SE3AugmentationConfig,
     collect_demos,
+    collect_labelled_rollouts,
     load_demos,
     read_metadata,
 )
+from nsactor.envs.data.plan import PlanTolerance
 from nsactor.envs.geometry import quat_to_euler_xyz_deg
 from nsactor.envs.keys import INSTRUCTION_ID
 from nsactor.modules.condenser import birds_eye_view
@@ -54,20 +58,56 @@ from .vqvae_pretrain import load_vqvae_checkpoint, pretrain_vqvae, save_vqvae_ch
 # --------------------------------------------------------------------------------------------
 # data
 # --------------------------------------------------------------------------------------------
-def dataset_dir(data_cfg: DictConfig, tasks: list[str], demos_per_task: int, seed: int) -> Path:
+def data_settings(data_cfg: DictConfig, model_cfg: NSactorConfig, train_cfg: DictConfig) -> dict:
+    """What the stored rows hold, from what the model reads: ``data.nerf_views: auto`` stores the extra views only
+    when the rendering loss is on (``field.lambda_recon > 0``: the ``paper`` preset; the ``cpu`` preset has it off),
+    ``data.augment_every: auto`` stores PerAct's demo-augmentation frames only when training reads them
+    (``train.use_augmentation_frames``). An explicit number is kept."""
+    views, every = data_cfg.get("nerf_views", "auto"), data_cfg.get("augment_every", "auto")
+    reads_views = model_cfg.field.lambda_recon > 0
+    return {
+        "nerf_views": (19 if reads_views else 0) if views == "auto" else int(views),
+        "augment_every": (10 if train_cfg.get("use_augmentation_frames", False) else 0) if every == "auto"
+        else int(every),
+    }
+
+
+def perturb_config(data_cfg: DictConfig) -> PerturbConfig:
+    """``data.perturb`` (DART noise of the demos; absent or zero: clean demos)."""
+    p = data_cfg.get("perturb") or {}
+    return PerturbConfig(**{k: float(v) for k, v in dict(p).items()})
+
+
+def dataset_dir(data_cfg: DictConfig, tasks: list[str], demos_per_task: int, seed: int,
+                settings: dict | None = None) -> Path:
     """Where the demos of this data config live (``data.dir`` or a folder named after the config)."""
     if data_cfg.get("dir"):
         return Path(data_cfg.dir)
-    key = json.dumps({"tasks": sorted(tasks), "seed": seed, **{k: data_cfg[k] for k in
-                      ("cameras", "image_size", "nerf_views", "nerf_image_size", "augment_every")}}, sort_keys=True,
-                     default=list)
+    settings = settings or {k: data_cfg[k] for k in ("nerf_views", "augment_every")}
+    key = {"tasks": sorted(tasks), "seed": seed, **{k: data_cfg[k] for k in ("cameras", "image_size",
+                                                                            "nerf_image_size")}, **settings}
+    perturb = perturb_config(data_cfg)
+    if perturb.active:  # clean demos keep the folder names they had before DART existed
+        key["perturb"] = [perturb.translation_m, perturb.rotation_deg, perturb.probability]
+    key = json.dumps(key, sort_keys=True, default=list)
     return Path(data_cfg.root) / f"demos_{hashlib.sha1(key.encode()).hexdigest()[:10]}"
 
 
+def collection_config(data_cfg: DictConfig, tasks: list[str], demos_per_task: int, seed: int, out: Path,
+                      settings: dict, progress: bool = True, ray_address: str | None = None) -> CollectionConfig:
+    return CollectionConfig(
+        tasks=list(tasks), demos_per_task=demos_per_task, out=str(out), workers=int(data_cfg.workers),
+        seed=seed, cameras=tuple(data_cfg.cameras), image_size=int(data_cfg.image_size),
+        nerf_views=int(settings["nerf_views"]), nerf_image_size=int(data_cfg.nerf_image_size),
+        augment_every=int(settings["augment_every"]), progress=progress, perturb=perturb_config(data_cfg),
+        engine=str(data_cfg.get("engine", "local")), ray_address=ray_address)
+
+
 def make_dataset(data_cfg: DictConfig, tasks: list[str], demos_per_task: int, seed: int, progress: bool = True,
-                 ray_address: str | None = None):
+                 ray_address: str | None = None, settings: dict | None = None):
     """Collect the missing demos (resumable) and return the dataset folder."""
-    root = dataset_dir(data_cfg, tasks, demos_per_task, seed)
+    settings = settings or {k: data_cfg[k] for k in ("nerf_views", "augment_every")}
+    root = dataset_dir(data_cfg, tasks, demos_per_task, seed, settings)
     need = True
     if (root / "metadata.json").exists():
         try:
@@ -76,14 +116,108 @@ def make_dataset(data_cfg: DictConfig, tasks: list[str], demos_per_task: int, se
         except DatasetError:
             need = True
     if need:
-        collect_demos(CollectionConfig(
-            tasks=list(tasks), demos_per_task=demos_per_task, out=str(root), workers=int(data_cfg.workers),
-            seed=seed, cameras=tuple(data_cfg.cameras), image_size=int(data_cfg.image_size),
-            nerf_views=int(data_cfg.nerf_views), nerf_image_size=int(data_cfg.nerf_image_size),
-            augment_every=int(data_cfg.augment_every), progress=progress,
-            engine=str(data_cfg.get("engine", "local")), ray_address=ray_address))
+        collect_demos(collection_config(data_cfg, tasks, demos_per_task, seed, root, settings, progress, ray_address))
     return root
 
+
+# --------------------------------------------------------------------------------------------
+# expert-labelled policy rollouts (DAgger)
+# --------------------------------------------------------------------------------------------
+DAGGER_FIRST_INDEX = 10_000  # DAgger scenes: episode indices from here on (demos use the first few hundred)
+
+
+@dataclass(frozen=True)
+class DaggerConfig:
+    """``train.dagger``: between phases of training, the current policy runs on fresh training scenes and the
+    expert labels every state still on its plan (``nsactor.envs.data.collect_labelled_rollouts``)."""
+
+    rounds: int = 0  # 0: off
+    episodes_per_task: int = 0  # policy rollouts per task and round (0: off)
+    start: float = 0.5  # the first round runs after this fraction of training; the others evenly after it
+    ratio: float = 0.5  # fraction of every batch drawn from the DAgger rows (once there are some)
+    seeds_per_task: int = 1000  # training scenes reserved for DAgger per task (indices from DAGGER_FIRST_INDEX)
+    tcp_m: float = 0.04  # plan tolerances (nsactor.envs.data.plan.PlanTolerance)
+    tcp_deg: float = 20.0
+
+    def __post_init__(self):
+        if self.rounds < 0 or self.episodes_per_task < 0:
+            raise ValueError(f"train.dagger.rounds and episodes_per_task must be >= 0, got {self.rounds}, "
+                             f"{self.episodes_per_task}")
+        if self.enabled and self.rounds * self.episodes_per_task > self.seeds_per_task:
+            raise ValueError(f"train.dagger: {self.rounds} rounds x {self.episodes_per_task} episodes per task need "
+                             f"{self.rounds * self.episodes_per_task} training scenes per task, but only "
+                             f"seeds_per_task={self.seeds_per_task} are reserved; no training seeds left for the "
+                             f"later rounds (lower rounds or episodes_per_task, or raise seeds_per_task)")
+        if not 0.0 <= self.start < 1.0:
+            raise ValueError(f"train.dagger.start={self.start!r}: expected a fraction of training in [0, 1)")
+        if not 0.0 < self.ratio < 1.0:
+            raise ValueError(f"train.dagger.ratio={self.ratio!r}: expected a batch fraction in (0, 1)")
+
+    @property
+    def enabled(self) -> bool:
+        return self.rounds > 0 and self.episodes_per_task > 0
+
+    @classmethod
+    def of(cls, train_cfg: DictConfig) -> DaggerConfig:
+        d = train_cfg.get("dagger") or {}
+        d = OmegaConf.to_container(d, resolve=True) if isinstance(d, DictConfig) else dict(d)
+        return cls(**d)
+
+    def round_starts(self, total: float) -> list[float]:
+        """When (in steps or seconds of ``total``) each round runs: at ``start``, then evenly up to the end."""
+        if not self.enabled:
+            return []
+        return [total * (self.start + (1.0 - self.start) * r / self.rounds) for r in range(self.rounds)]
+
+
+def run_dagger_round(dagger: DaggerConfig, round_index: int, checkpoint: Path, data_cfg: DictConfig,
+                     tasks: list[str], seed: int, out: Path, settings: dict, progress: bool = True,
+                     ray_address: str | None = None) -> dict:
+    """One DAgger round: the policy of ``checkpoint`` on ``episodes_per_task`` fresh training scenes per task, the
+    on-plan rows appended to the dataset at ``out`` (resumable, atomic per episode)."""
+    cfg = collection_config(data_cfg, tasks, dagger.episodes_per_task, seed, out, settings, progress, ray_address)
+    cfg = replace(cfg, first_index=DAGGER_FIRST_INDEX + round_index * dagger.episodes_per_task, round=round_index,
+                  augment_every=0)
+    engine = str(data_cfg.get("engine", "local"))
+    factory = functools.partial(load_policy, policy_source(checkpoint, engine))
+    stats = collect_labelled_rollouts(cfg, factory, PlanTolerance(tcp_m=dagger.tcp_m, tcp_deg=dagger.tcp_deg))
+    # the round as the dataset holds it (a resumed round: the episodes of every attempt)
+    meta = read_metadata(out)
+    counts = meta.collection.get("rounds", {}).get(str(round_index), {})
+    return {"round": round_index, "rows": sum(e.rows for e in meta.episodes if e.round == round_index),
+            "episodes": int(counts.get("episodes", 0)), "policy_success": int(counts.get("successes", 0)),
+            "on_plan_fraction": round(counts.get("on_plan", 0) / max(counts.get("observed", 0), 1), 4),
+            "seconds": round(stats.get("seconds", 0.0), 1)}
+
+
+class MixedDataset:
+    """Batches of two datasets in a fixed proportion: ``1 - ratio`` of every batch from ``primary`` (the demos),
+    ``ratio`` from ``secondary`` (the DAgger rows). Same interface as ``DemoDataset`` for the training loop."""
+
+    def __init__(self, primary, secondary, ratio: float):
+        self.primary, self.secondary, self.ratio = primary, secondary, float(ratio)
+        self.semantic_labels = primary.semantic_labels
+
+    def __len__(self) -> int:
+        return len(self.primary) + len(self.secondary)
+
+    def split(self, batch_size: int, world_size: int = 1) -> tuple[int, int]:
+        k = int(round(batch_size * self.ratio / world_size)) * world_size
+        k = min(max(k, world_size), batch_size - world_size)
+        return batch_size - k, k
+
+    def sample_shard(self, rank: int, world_size: int, batch_size: int) -> TensorDictBase:
+        a, b = self.split(batch_size, world_size)
+        first = self.primary.sample_shard(rank, world_size, a)
+        second = self.secondary.sample_shard(rank, world_size, b)
+        k1, k2 = set(first.keys(True, True)), set(second.keys(True, True))
+        batch = torch.cat([first.exclude(*(k1 - k2)), second.exclude(*(k2 - k1))])
+        # the instruction texts (a non-tensor stack) in batch order, as the loss and the actor read them
+        batch.set(K.INSTRUCTION, first.get(K.INSTRUCTION).tolist() + second.get(K.INSTRUCTION).tolist())
+        return batch
+
+    def sample(self, batch_size: int | None = None) -> TensorDictBase:
+        return self.sample_shard(0, 1, int(batch_size or self.primary.buffer._batch_size))
 
 # --------------------------------------------------------------------------------------------
 # tokenizer
@@ -140,7 +274,8 @@ def build_agent(cfg: NSactorConfig, semantic_labels: list[str] | None, tokenizer
 
 
 def training_payload(loss: NSactorLoss, optimizer, step: int, cfg: NSactorConfig, run_cfg: DictConfig,
-                     sampler_generator: torch.Generator | None, metrics: dict) -> dict:
+                     sampler_generator: torch.Generator | None, metrics: dict,
+                     extra_generator: torch.Generator | None = None) -> dict:
     return {
         "model_schema": MODEL_SCHEMA_VERSION,
         "model_config": cfg.to_dict(),
@@ -150,6 +285,8 @@ def training_payload(loss: NSactorLoss, optimizer, step: int, cfg: NSactorConfig
         "step": int(step),
         "rng": rng_state(),
         "sampler_rng": sampler_generator.get_state() if sampler_generator is not None else None,
+        # the DAgger rows' sampler (bc_multitask with train.dagger)
+        "extra_sampler_rng": extra_generator.get_state() if extra_generator is not None else None,
         "metrics": metrics,
     }
 
@@ -237,9 +374,40 @@ class DistributedContext:
         flat /= self.world_size
         return TensorDict({k: v.cpu() for k, v in zip(keys, flat.unbind(0), strict=True)}, batch_size=[])
 
+    def any(self, flag: bool) -> bool:
+        """True on every rank when ``flag`` is true on any rank (e.g. a wall-clock budget that rank 0 sees run out)."""
+        if not self.enabled:
+            return bool(flag)
+        t = torch.tensor([float(flag)], device=self.device)
+        dist.all_reduce(t, op=dist.ReduceOp.MAX)
+        return bool(t.item())
+
     def close(self) -> None:
         if self.enabled:
             dist.destroy_process_group()
+
+
+class TrainingClock:
+    """Seconds spent in the training loop itself: ``pause()`` / ``resume()`` around work that should not count (DAgger
+    rounds, intermediate evaluations); ``start`` is what an earlier, resumed run had spent."""
+
+    def __init__(self, start: float = 0.0):
+        self.start = float(start)
+        self._t0 = time.perf_counter()
+        self._paused = 0.0
+        self._pause_t: float | None = None
+
+    def pause(self) -> None:
+        self._pause_t = time.perf_counter()
+
+    def resume(self) -> None:
+        if self._pause_t is not None:
+            self._paused += time.perf_counter() - self._pause_t
+            self._pause_t = None
+
+    def seconds(self) -> float:
+        now = self._pause_t if self._pause_t is not None else time.perf_counter()
+        return self.start + now - self._t0 - self._paused
 
 
 def init_distributed(enabled: bool, device: str = "cpu") -> DistributedContext:

@@ -26,8 +26,12 @@ from nsactor.agents.nsactor import make_optimizer as make_lamb
 from nsactor.agents.reporting import bar_chart, read_csv_logger, results_markdown, training_curves
 from nsactor.agents.rerun_viz import RerunEpisodeLogger, rerun_mode, show_recordings
 from nsactor.agents.training import (
+    DaggerConfig,
+    MixedDataset,
+    TrainingClock,
     build_agent,
     data_parallel,
+    data_settings,
     dataset_for_training,
     init_distributed,
     learning_rate,
@@ -37,6 +41,7 @@ from nsactor.agents.training import (
     make_tokenizer,
     model_config,
     policy_source,
+    run_dagger_round,
     save_training_checkpoint,
     train_step,
 )
@@ -59,14 +64,14 @@ def make_env_config(cfg: DictConfig, tasks: list[str], episodes: int) -> EvalCon
                                       nerf_views=0))
 
 
-def make_buffer(cfg: DictConfig, tasks: list[str]):
+def make_buffer(cfg: DictConfig, tasks: list[str], settings: dict):
     n = int(cfg.demos_per_task)
-    root = make_dataset(cfg.data, tasks, n, int(cfg.data.seed), progress=cfg.progress, ray_address=cfg.ray.address)
+    root = make_dataset(cfg.data, tasks, n, int(cfg.data.seed), progress=cfg.progress, ray_address=cfg.ray.address,
+                        settings=settings)
     return dataset_for_training(root, cfg.train, int(cfg.seed), demos_per_task=n)
 
 
-def make_model(cfg: DictConfig, dataset, out: Path):
-    model_cfg = model_config(cfg.model, cfg.data.cameras)
+def make_model(cfg: DictConfig, model_cfg, dataset, out: Path):
     tokenizer, tok_info = make_tokenizer(cfg.tokenizer, model_cfg, dataset, out, int(cfg.seed), progress=cfg.progress)
     actor, loss = build_agent(model_cfg, dataset.semantic_labels, tokenizer)
     return model_cfg, actor, loss, tok_info
@@ -98,12 +103,15 @@ def main(cfg: DictConfig) -> None:
     tasks = resolve_tasks(cfg.tasks)
     timings = {}
 
+    model_cfg = model_config(cfg.model, cfg.data.cameras)
+    settings = data_settings(cfg.data, model_cfg, cfg.train)  # the rows hold what this model reads
+    dagger = DaggerConfig.of(cfg.train)
     # Rank 0 collects the demos and pretrains the tokenizer; the other ranks then open what it wrote.
     if not ctx.is_main:
         ctx.barrier()
-    dataset = make_buffer(cfg, tasks)
+    demos = dataset = make_buffer(cfg, tasks, settings)
     timings["data_s"] = time.perf_counter() - t_start
-    model_cfg, actor, loss, tok_info = make_model(cfg, dataset, out)
+    model_cfg, actor, loss, tok_info = make_model(cfg, model_cfg, dataset, out)
     timings["tokenizer_s"] = time.perf_counter() - t_start - timings["data_s"]
     if ctx.is_main:
         ctx.barrier()
@@ -111,15 +119,27 @@ def main(cfg: DictConfig) -> None:
     optimizer = make_optimizer(cfg.train, loss)
     generator = dataset.buffer._sampler.generator if hasattr(dataset.buffer._sampler, "generator") else None
 
-    step, metrics = 0, {"history": [], "train": {}}
+    dagger_dir = out / "dagger"
+
+    def with_dagger_rows(round_index: int):
+        """The demos mixed with every DAgger row so far (a generator of its own, seeded by the round)."""
+        rows = dataset_for_training(dagger_dir, cfg.train, int(cfg.seed) + 1 + round_index)
+        return MixedDataset(demos, rows, dagger.ratio)
+
+    step, metrics = 0, {"history": [], "train": {}, "dagger": {"rounds": []}}
     if cfg.resume and last.exists():
         ckpt = load_training_checkpoint(last)
         loss.load_state_dict(ckpt["loss_state"])
         optimizer.load_state_dict(ckpt["optimizer"])
         step, metrics = int(ckpt["step"]), ckpt["metrics"]
+        metrics.setdefault("dagger", {"rounds": []})
         set_rng_state(ckpt["rng"])
         if generator is not None and ckpt["sampler_rng"] is not None:
             generator.set_state(ckpt["sampler_rng"])
+        if metrics["dagger"]["rounds"]:  # the rows of the rounds done before the kill, at their sampler state
+            dataset = with_dagger_rows(len(metrics["dagger"]["rounds"]) - 1)
+            if ckpt.get("extra_sampler_rng") is not None:
+                dataset.secondary.buffer._sampler.generator.set_state(ckpt["extra_sampler_rng"])
         if ctx.is_main:
             print(f"resumed from {last} at step {step}")
     model = data_parallel(loss, ctx)  # DistributedDataParallel in a torchrun run, else the loss itself
@@ -132,8 +152,9 @@ def main(cfg: DictConfig) -> None:
 
     def checkpoint(path: Path):
         if ctx.is_main:  # rank 0 alone writes; every rank holds the same weights and sampler state
+            extra = dataset.secondary.buffer._sampler.generator if isinstance(dataset, MixedDataset) else None
             save_training_checkpoint(path, loss=loss, optimizer=optimizer, step=step, cfg=model_cfg, run_cfg=cfg,
-                                     sampler_generator=generator, metrics=metrics)
+                                     sampler_generator=generator, metrics=metrics, extra_generator=extra)
 
     if ctx.is_main:
         print(f"NSactor ({cfg.model.preset}, predictor={cfg.model.predictor}): {count_parameters(actor):,} "
@@ -145,10 +166,37 @@ def main(cfg: DictConfig) -> None:
     step0 = step
     bar = tqdm(total=int(cfg.train.steps), initial=step, desc="train", disable=not (cfg.progress and ctx.is_main))
     steps = int(cfg.train.steps)
-    while step < steps:
+    # train.minutes caps the training clock (DAgger rounds and intermediate evaluations do not count against it); the
+    # learning-rate schedule and the rounds follow whichever of steps and minutes runs out first
+    budget_s = 60.0 * float(cfg.train.minutes) if cfg.train.get("minutes") else None
+    clock = TrainingClock(metrics.get("train_seconds", 0.0))
+
+    def progress() -> float:
+        return max(step / steps, clock.seconds() / budget_s if budget_s else 0.0)
+
+    round_starts = dagger.round_starts(1.0)
+    while step < steps and not ctx.any(budget_s is not None and clock.seconds() >= budget_s):
+        done_rounds = len(metrics["dagger"]["rounds"])
+        if done_rounds < len(round_starts) and progress() >= round_starts[done_rounds]:
+            clock.pause()
+            # DAgger: the current policy on fresh training scenes, the expert's labels of its on-plan states
+            path = out / "checkpoints" / f"dagger_{done_rounds}.pt"
+            checkpoint(path)
+            if ctx.is_main:
+                stats = run_dagger_round(dagger, done_rounds, path, cfg.data, tasks, int(cfg.data.seed), dagger_dir,
+                                         settings, progress=cfg.progress, ray_address=cfg.ray.address)
+                metrics["dagger"]["rounds"].append(stats)
+                print(f"dagger round {done_rounds}: {stats}")
+            ctx.barrier()
+            if not ctx.is_main:  # every rank records the same rounds
+                metrics["dagger"]["rounds"].append({"round": done_rounds})
+            dataset = with_dagger_rows(done_rounds)
+            checkpoint(last)
+            clock.resume()
         batch = dataset.sample_shard(ctx.rank, ctx.world_size, int(cfg.train.batch_size)).to(ctx.device)
-        total, losses = train_step(model, optimizer, batch, learning_rate(cfg.train, step, step / steps), ctx)
+        total, losses = train_step(model, optimizer, batch, learning_rate(cfg.train, step, progress()), ctx)
         step += 1
+        metrics["train_seconds"] = clock.seconds()
         bar.update(1)
         if step % int(cfg.train.log_every) == 0 or step == int(cfg.train.steps):
             losses = ctx.mean(losses.set("loss", total))  # the global batch's losses, on every rank
@@ -161,9 +209,11 @@ def main(cfg: DictConfig) -> None:
             checkpoint(last)
         if int(cfg.train.eval_every) and step % int(cfg.train.eval_every) == 0 and step < int(cfg.train.steps) \
                 and ctx.is_main:
+            clock.pause()
             path = out / "checkpoints" / f"step_{step}.pt"
             checkpoint(path)
             res = evaluate(path, cfg, tasks, int(cfg.train.eval_episodes), None, "off")
+            clock.resume()
             point = {"step": step, "tasks": {t: r["success_rate"] for t, r in res["tasks"].items()},
                      "mean_success": res["mean_success"], "episodes_per_task": int(cfg.train.eval_episodes)}
             metrics["history"].append(point)
@@ -171,8 +221,13 @@ def main(cfg: DictConfig) -> None:
             if logger is not None:
                 logger.log_metrics({"eval/mean_success": res["mean_success"]}, step=step)
     bar.close()
+    checkpoint(last)  # where a budget stopped it (resume=true then ends at once)
     timings["train_s"] = time.perf_counter() - t_train
-    timings["train_samples_per_second"] = (step - step0) * int(cfg.train.batch_size) / max(timings["train_s"], 1e-9)
+    timings["train_clock_s"] = clock.seconds()  # the training loop alone (rounds and evaluations excluded)
+    timings["steps"] = step
+    timings["step_ms"] = 1000.0 * (clock.seconds() - clock.start) / max(step - step0, 1)
+    timings["train_samples_per_second"] = (step - step0) * int(cfg.train.batch_size) / max(
+        clock.seconds() - clock.start, 1e-9)
     timings["processes"] = ctx.world_size
     final = out / "checkpoints" / "final.pt"
     checkpoint(final)
@@ -207,7 +262,8 @@ def main(cfg: DictConfig) -> None:
            "seed": int(cfg.seed), "final": {t: r["success_rate"] for t, r in res["tasks"].items()},
            "history": metrics["history"],
            "generalization": {t: r["success_rate"] for t, r in (gen or {"tasks": {}})["tasks"].items()},
-           "demos_per_task": int(cfg.demos_per_task), "steps": int(cfg.train.steps),
+           "demos_per_task": int(cfg.demos_per_task), "steps": int(cfg.train.steps), "dagger": metrics["dagger"],
+           "data": settings | {"perturb": OmegaConf.to_container(cfg.data.get("perturb") or {}, resolve=True)},
            "episodes_per_task": int(cfg.eval.episodes_per_task),
            "generalization_episodes": int(cfg.eval.generalization_episodes), "tokenizer": tok_info}
     atomic_write_json(out / "run.json", run)

@@ -15,9 +15,15 @@ data:                         # -> nsactor.agents.training.make_dataset
   workers: 2
   cameras: [front]            # GNFactor/NSactor: the front RGB-D view only
   image_size: 128
-  nerf_views: 19              # extra views for the neural feature field (paper: 19)
+  nerf_views: auto            # extra views for the neural feature field (paper: 19); auto: 19 when the model's
+                              # rendering loss is on (paper preset), else 0 (the cpu preset: rows 7.6x smaller)
   nerf_image_size: 64         # smaller than the policy images to keep the dataset and rendering cheap on CPU
-  augment_every: 10           # PerAct demo augmentation (every 10th dense frame); 0 = off
+  augment_every: auto         # PerAct demo augmentation (every n-th dense frame); auto: 10 when
+                              # train.use_augmentation_frames, else 0 (not stored)
+  perturb:                    # DART: the expert executes noisy versions of its perturbable keyframes, rows keep
+    translation_m: 0.0        #   the clean labels; Gaussian std per axis (m), 0 = clean demos
+    rotation_deg: 0.0         #   std of the rotation angle (deg)
+    probability: 1.0          #   chance that a perturbable keyframe is perturbed
   engine: local               # local | ray (collection workers as Ray actors, at ray.address)
 
 tokenizer:                    # -> nsactor.agents.training.make_tokenizer
@@ -34,7 +40,9 @@ model:                        # -> nsactor.agents.training.model_config
   overrides: {}               # nested NSactorConfig fields, e.g. +model.overrides.fine.half_size=0.2
 
 train:                        # -> the training loop
-  steps: 10000                # ~0.21 s per step on 2 cores: ~35 min, the recipe within 60 min (docs/design.md)
+  steps: 10000                # at most this many steps (the cosine schedule runs over steps or minutes, whichever
+  minutes: null               # runs out first); minutes: a wall-clock cap on the training loop (null: none);
+                              # DAgger rounds and intermediate evaluations do not count against it
   batch_size: 8               # the global batch: split evenly over the processes of a distributed run
   distributed: false          # true under torchrun: DistributedDataParallel (gloo on CPU, nccl on CUDA)
   device: cpu                 # cpu | cuda (cuda:LOCAL_RANK per process in a distributed run)
@@ -50,6 +58,14 @@ train:                        # -> the training loop
   log_every: 25
   eval_every: 5000            # intermediate evaluations (Table II best checkpoint); 0 = final only
   eval_episodes: 5            # episodes per task of the intermediate evaluations
+  dagger:                     # expert-labelled policy rollouts (DAgger) between phases of training
+    rounds: 0                 # 0 = off
+    episodes_per_task: 0      # policy rollouts per task and round on fresh training scenes (0 = off)
+    start: 0.5                # the first round after this fraction of the steps, the others evenly after it
+    ratio: 0.5                # fraction of every batch from the DAgger rows once a round has run
+    seeds_per_task: 1000      # training scenes reserved for DAgger per task (rounds x episodes must fit)
+    tcp_m: 0.04               # on-plan tolerance of the gripper position (nsactor.envs.data.plan)
+    tcp_deg: 20.0             # and orientation
 
 eval:                         # -> nsactor.envs.data.evaluation.evaluate_policy
   episodes_per_task: 25

@@ -11,6 +11,10 @@ nerf_views: 19          # extra neural-field views per keyframe (paper: 19)
 nerf_image_size: 128
 augment_every: 0        # PerAct demo augmentation: every n-th dense frame (PerAct: 10); 0 = off
 max_keyframes: 25
+perturb:                # DART: noisy versions of the expert's perturbable keyframes (approach, retreat, transport);
+  translation_m: 0.0    #   rows keep the plan's clean keyframe as label; a demo is kept only if it still succeeds.
+  rotation_deg: 0.0     #   Gaussian std per axis (m) and of the rotation angle (deg); 0 = clean demos
+  probability: 1.0      #   chance that a perturbable keyframe is perturbed
 progress: true
 engine: local           # local (worker processes on this machine) | ray (Ray actors, one per worker)
 ray:

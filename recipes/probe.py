@@ -27,14 +27,18 @@ import torch
 from nsactor.agents.nsactor import count_parameters
 from nsactor.agents.nsactor import make_optimizer as make_lamb
 from nsactor.agents.training import (
+    DaggerConfig,
+    MixedDataset,
     action_accuracy,
     build_agent,
+    data_settings,
     dataset_for_training,
     learning_rate,
     load_policy,
     make_dataset,
     make_tokenizer,
     model_config,
+    run_dagger_round,
     save_training_checkpoint,
     train_step,
 )
@@ -45,19 +49,18 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 
-def make_buffer(cfg: DictConfig, tasks: list[str]):
+def make_buffer(cfg: DictConfig, tasks: list[str], settings: dict):
     """Training split (first ``demos_per_task`` demos, augmented batches) and validation split (the next
     ``val_demos``, keyframes only, unaugmented)."""
     n, v = int(cfg.demos_per_task), int(cfg.val_demos)
-    root = make_dataset(cfg.data, tasks, n + v, int(cfg.data.seed), progress=cfg.progress)
+    root = make_dataset(cfg.data, tasks, n + v, int(cfg.data.seed), progress=cfg.progress, settings=settings)
     train = dataset_for_training(root, cfg.train, int(cfg.seed), demos_per_task=n)
     train_rows = load_demos(root, tasks=tasks, keyframes_only=True, episodes=range(n), verify=False)
     val = load_demos(root, tasks=tasks, keyframes_only=True, episodes=range(n, n + v), verify=False) if v else None
     return train, train_rows, val
 
 
-def make_model(cfg: DictConfig, dataset, run_dir: Path):
-    model_cfg = model_config(cfg.model, cfg.data.cameras)
+def make_model(cfg: DictConfig, model_cfg, dataset, run_dir: Path):
     tokenizer, tok_info = make_tokenizer(cfg.tokenizer, model_cfg, dataset, run_dir, int(cfg.seed),
                                          progress=cfg.progress)
     actor, loss = build_agent(model_cfg, dataset.semantic_labels, tokenizer)
@@ -93,20 +96,39 @@ def main(cfg: DictConfig) -> None:
     if float(cfg.minutes) <= 0:
         raise ValueError(f"minutes must be > 0, got {cfg.minutes}")
 
-    dataset, train_rows, val_rows = make_buffer(cfg, tasks)
+    model_cfg = model_config(cfg.model, cfg.data.cameras)
+    settings = data_settings(cfg.data, model_cfg, cfg.train)
+    dagger = DaggerConfig.of(cfg.train)
+    demos, train_rows, val_rows = make_buffer(cfg, tasks, settings)
+    dataset = demos
     t_data = time.perf_counter() - t0
-    model_cfg, actor, loss, tok_info = make_model(cfg, dataset, run_dir)
+    model_cfg, actor, loss, tok_info = make_model(cfg, model_cfg, dataset, run_dir)
     optimizer = make_optimizer(cfg.train, loss)
     print(f"probe: {len(tasks)} tasks, {len(dataset)} training rows, {count_parameters(actor):,} parameters, "
           f"{cfg.minutes} min")
 
     budget = 60.0 * float(cfg.minutes)
     loss.train()
-    step, history = 0, []
+    step, history, rounds = 0, [], []
+    round_starts = dagger.round_starts(budget)  # in seconds of training; rollouts do not count against it
+    paused = 0.0
     t_train = time.perf_counter()
     bar = tqdm(total=int(budget), desc="train (s)", disable=not cfg.progress,
                bar_format="{l_bar}{bar}| {n:.0f}/{total}s")
-    while (elapsed := time.perf_counter() - t_train) < budget:
+    while (elapsed := time.perf_counter() - t_train - paused) < budget:
+        if len(rounds) < len(round_starts) and elapsed >= round_starts[len(rounds)]:
+            t_round = time.perf_counter()
+            path = run_dir / f"dagger_{len(rounds)}.pt"
+            save_training_checkpoint(path, loss=loss, optimizer=optimizer, step=step, cfg=model_cfg, run_cfg=cfg,
+                                     sampler_generator=None, metrics={"history": history})
+            stats = run_dagger_round(dagger, len(rounds), path, cfg.data, tasks, int(cfg.data.seed),
+                                     run_dir / "dagger", settings, progress=cfg.progress)
+            rounds.append(stats)
+            print(f"dagger round {stats['round']}: {stats}")
+            rows = dataset_for_training(run_dir / "dagger", cfg.train, int(cfg.seed) + len(rounds))
+            dataset = MixedDataset(demos, rows, dagger.ratio)
+            paused += time.perf_counter() - t_round
+            continue
         lr = learning_rate(cfg.train, step, elapsed / budget)
         total, losses = train_step(loss, optimizer, dataset.sample(), lr)
         step += 1
@@ -118,7 +140,7 @@ def main(cfg: DictConfig) -> None:
             history.append(point)
             bar.set_postfix(loss=f"{float(total):.2f}", acc_trans_fine=f"{float(losses.get('acc_trans_fine', 0)):.2f}")
     bar.close()
-    train_seconds = time.perf_counter() - t_train
+    train_seconds = time.perf_counter() - t_train - paused
     checkpoint = run_dir / "final.pt"
     save_training_checkpoint(checkpoint, loss=loss, optimizer=optimizer, step=step, cfg=model_cfg, run_cfg=cfg,
                              sampler_generator=None, metrics={"history": history})
@@ -129,6 +151,7 @@ def main(cfg: DictConfig) -> None:
         "step_ms": round(1000 * train_seconds / max(step, 1), 1),
         "train": action_accuracy(actor, train_rows),
         "val": action_accuracy(actor, val_rows) if val_rows is not None else {},
+        "dagger": {"rounds": rounds}, "data": settings,
     }
     success = {}
     if cfg.eval.train_scenes:  # the demos' own scenes: episode i of task t is episode_seeds(data.seed, t, n)[i]
@@ -141,6 +164,7 @@ def main(cfg: DictConfig) -> None:
     result |= {"model": model_cfg.to_dict(), "overrides": overrides,
                "train_cfg": OmegaConf.to_container(cfg.train, resolve=True), "tokenizer": tok_info, "history": history,
                "timings": {"data_s": round(t_data, 1), "train_s": round(train_seconds, 1),
+                           "dagger_s": round(paused, 1),
                            "total_s": round(time.perf_counter() - t0, 1)}, "checkpoint": str(checkpoint)}
     atomic_write_json(out, result)
     brief = {k: result[k] for k in ("steps", "samples_per_second", "step_ms")}

@@ -19,9 +19,13 @@ data:                         # -> nsactor.agents.training.make_dataset (the sam
   workers: 2
   cameras: [front]
   image_size: 128
-  nerf_views: 19
+  nerf_views: auto            # auto: the extra views only when the model's rendering loss is on
   nerf_image_size: 64
-  augment_every: 10
+  augment_every: auto         # auto: PerAct's augmentation frames only when train.use_augmentation_frames
+  perturb:                    # DART noise of the demos (bc_multitask.yaml documents it)
+    translation_m: 0.0
+    rotation_deg: 0.0
+    probability: 1.0
 
 tokenizer:                    # -> nsactor.agents.training.make_tokenizer (predictor=var only)
   checkpoint: null            # default: <out stem>.tokenizer.pt, pretrained on the training demos if missing
@@ -47,6 +51,14 @@ train:
   se3_augmentation: true
   use_augmentation_frames: false  # PerAct demo-augmentation rows off: closed loop never sees them (experiments M1)
   log_every: 100
+  dagger:                     # DAgger rounds at fractions of the wall-clock budget (bc_multitask.yaml documents it);
+    rounds: 0                 # the rollouts pause the training clock
+    episodes_per_task: 0
+    start: 0.5
+    ratio: 0.5
+    seeds_per_task: 1000
+    tcp_m: 0.04
+    tcp_deg: 20.0
 
 eval:
   train_scenes: true          # closed loop on the training demos' own scenes (seed = data.seed)

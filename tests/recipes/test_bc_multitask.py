@@ -37,7 +37,32 @@ def test_smoke_full_pipeline_with_reports_and_rerun(tmp_path, data_dir):
     out = tmp_path / "run"
     proc = _run([TASKS, *SMALL, f"data.dir={data_dir}", f"out={out}", "train.steps=4", "train.log_every=2",
                  "train.checkpoint_every=2", "train.eval_every=0", "eval.episodes_per_task=1", "eval.workers=2",
-                 "eval.generalization_episodes=1", "rerun=save"])
+                 "eval.generalization_episodes=1", "rerun=save", "train.dagger.rounds=1",
+                 "train.dagger.episodes_per_task=1", "train.dagger.start=0.5"])
+    # one DAgger round at step 2: the policy's on-plan states with the expert's labels, appended and sampled
+    run = json.loads((out / "run.json").read_text())
+    (rnd,) = run["dagger"]["rounds"]
+    assert rnd["round"] == 0 and rnd["episodes"] == 2 and rnd["rows"] >= 2  # at least each scene's first state
+    assert 0 < rnd["on_plan_fraction"] <= 1
+    from nsactor.envs.data import read_metadata
+
+    meta = read_metadata(out / "dagger")
+    assert {(e.source, e.round) for e in meta.episodes} == {("dagger", 0)} and len(meta.episodes) == 2
+    assert sum(e.rows for e in meta.episodes) == rnd["rows"]
+    # the closed-loop diagnosis of the final checkpoint on its own training demos
+    diag = subprocess.run([sys.executable, "recipes/diagnose.py", f"checkpoint={out / 'checkpoints' / 'final.pt'}",
+                           "tasks=[phone_on_base]", "episodes=1", "max_keyframes=3", f"out={tmp_path / 'diag'}"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert diag.returncode == 0, diag.stderr[-3000:]
+    report = json.loads((tmp_path / "diag" / "diagnose.json").read_text())
+    (ep,) = report["episodes"]
+    assert ep["task"] == "phone_on_base" and ep["index"] == 0 and 1 <= ep["keyframes"] <= 3
+    first = ep["steps"][0]
+    assert first["on_plan"] and first["rgb_diff"] < 1.0 and first["gripper_dist_cm"] < 0.1  # the demo's own scene
+    assert first["trans_err_recorded_cm"] == pytest.approx(first["trans_err_closed_cm"], abs=0.5)
+    assert set(report["tasks"]["phone_on_base"]) >= {"success", "off_plan", "trans_err_recorded_cm",
+                                                     "trans_err_closed_cm"}
+    assert (tmp_path / "diag" / "diagnose.png").stat().st_size > 1000
     ev = json.loads((out / "eval.json").read_text())
     assert {"checkpoint", "seed", "tasks", "mean_success", "episodes_per_second"} <= set(ev)
     for t in ("phone_on_base", "slide_block_to_color_target"):

@@ -1,0 +1,200 @@
+"""Closed loop against the recorded demos, keyframe by keyframe: where does a trained policy leave the data?
+
+    python recipes/diagnose.py checkpoint=probe_slide/final.pt tasks=[slide_block_to_color_target] episodes=10
+    python recipes/diagnose.py checkpoint=runs/bc_multitask/checkpoints/final.pt tasks=train episodes=3 out=diag
+
+For each of the first ``episodes`` training demos of every task (the scenes the policy was trained on; the dataset
+is the checkpoint's own, from its run config, or ``data_dir``), the policy runs closed loop on the demo's scene. At
+every keyframe step ``k`` it is also run on the demo's *recorded* observation ``k``, and the two are compared:
+
+- the observations: mean absolute RGB difference (of 255), mean depth difference (cm), gripper distance (cm);
+- the predictions against the demo's label ``k``: translation error (cm) and worst-axis rotation error (deg) on the
+  recorded and on the closed-loop observation, gripper and collision agreement;
+- the closed-loop state against the expert's plan (``nsactor.envs.data.plan``): on plan or not, and which
+  criterion failed first (gripper far from the plan's pose, an object moved, the gripper command).
+
+Writes ``out/diagnose.json`` (per episode and step, and a per-task summary: success, the first off-plan step, mean
+errors on recorded vs closed-loop observations) and ``out/diagnose.png`` (translation error per keyframe on the
+recorded and the closed-loop observations). The fit of the training rows is the recorded column; what the policy
+meets is the closed-loop one: a gap between them is the covariate shift of ``docs/design.md`` section 9.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import hydra
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from nsactor.agents.nsactor import NSactorConfig  # noqa: E402
+from nsactor.agents.training import data_settings, dataset_dir, load_policy, load_training_checkpoint  # noqa: E402
+from nsactor.envs import keys as K  # noqa: E402
+from nsactor.envs import make_env, resolve_tasks  # noqa: E402
+from nsactor.envs.data import load_demos  # noqa: E402
+from nsactor.envs.data.io import atomic_write_json  # noqa: E402
+from nsactor.envs.data.plan import PlanTolerance, on_plan, reference_states, same_objects, world_state  # noqa: E402
+from nsactor.envs.geometry import quat_to_euler_xyz_deg  # noqa: E402
+from nsactor.envs.keys import INSTRUCTION_ID  # noqa: E402
+from omegaconf import DictConfig, OmegaConf  # noqa: E402
+from tensordict import TensorDict  # noqa: E402
+
+
+def make_data(cfg: DictConfig, ckpt: dict, tasks: list[str]):
+    """The checkpoint's training demos (``data_dir`` overrides the folder its run config names)."""
+    run_cfg = ckpt["run_config"]
+    if cfg.data_dir:
+        root = Path(cfg.data_dir)
+    else:
+        data, train = OmegaConf.create(run_cfg["data"]), OmegaConf.create(run_cfg["train"])
+        settings = data_settings(data, NSactorConfig.from_dict(ckpt["model_config"]), train)
+        n = int(run_cfg["demos_per_task"]) + int(run_cfg.get("val_demos", 0))
+        root = dataset_dir(data, resolve_tasks(run_cfg["tasks"]), n, int(data.seed), settings)
+    return load_demos(root, tasks=tasks, keyframes_only=True, verify=False)
+
+
+def _rot_err(a_q: torch.Tensor, b_q: torch.Tensor) -> float:
+    d = np.abs((quat_to_euler_xyz_deg(a_q.double().numpy()) - quat_to_euler_xyz_deg(b_q.double().numpy()) + 180.0)
+               % 360.0 - 180.0)
+    return float(d.max())
+
+
+def _why_off(state, ref, tol: PlanTolerance) -> str | None:
+    if on_plan(state, ref, tol):
+        return None
+    if state.gripper_open != ref.gripper_open:
+        return "gripper command"
+    if not same_objects(state, ref, tol):
+        return "object moved"
+    return "gripper pose"
+
+
+@torch.no_grad()
+def diagnose_episode(policy, env, ds, ep, cfg: DictConfig) -> dict:
+    rows = ds.data[ep.start: ep.start + ep.rows].clone()
+    instruction = ds.instructions[int(rows[0][INSTRUCTION_ID])]
+    tol = PlanTolerance()
+    refs = reference_states(env, ep.seed)
+    td = env.reset(TensorDict({K.EPISODE_SEED: torch.tensor([ep.seed])}, batch_size=[]))
+    steps, off_at, why = [], None, None
+    success = False
+    for k in range(int(cfg.max_keyframes)):
+        step = {"k": k}
+        obs = td.clone()
+        state = world_state(env)
+        if k < len(refs):
+            reason = _why_off(state, refs[k], tol)
+            step["on_plan"] = reason is None
+            if reason is not None and off_at is None:
+                off_at, why = k, reason
+        act = policy(obs)[K.ACTION]
+        if k < len(rows):
+            rec = rows[k].clone()
+            rec.set(K.INSTRUCTION, instruction)
+            label = rec[K.ACTION].clone()
+            rec_act = policy(rec.exclude(K.ACTION))[K.ACTION]
+            cam, rcam = obs[K.CAMERAS, "front"], rec[K.CAMERAS, "front"]
+            step |= {
+                "rgb_diff": float((cam[K.RGB].float() - rcam[K.RGB].float()).abs().mean()),
+                "depth_diff_cm": float(100 * (cam[K.DEPTH].float() - rcam[K.DEPTH].float()).abs().mean()),
+                "gripper_dist_cm": float(100 * (obs[K.EE_POSE][:3] - rec[K.EE_POSE][:3].float()).norm()),
+                "trans_err_recorded_cm": float(100 * (rec_act[K.POSITION] - label[K.POSITION]).norm()),
+                "trans_err_closed_cm": float(100 * (act[K.POSITION] - label[K.POSITION]).norm()),
+                "rot_err_recorded_deg": _rot_err(rec_act[K.QUATERNION], label[K.QUATERNION]),
+                "rot_err_closed_deg": _rot_err(act[K.QUATERNION], label[K.QUATERNION]),
+                "gripper_closed_ok": bool(int(act[K.GRIPPER_OPEN]) == int(label[K.GRIPPER_OPEN])),
+                "collision_closed_ok": bool(int(act[K.IGNORE_COLLISIONS]) == int(label[K.IGNORE_COLLISIONS])),
+            }
+        steps.append(step)
+        out = env.step(obs)
+        nxt = out["next"]
+        if bool(nxt[K.SUCCESS]):
+            success = True
+            break
+        if bool(nxt[K.DONE]):
+            break
+        td = nxt.clone()
+    return {"task": ep.task, "index": ep.index, "seed": ep.seed, "success": success, "keyframes": len(steps),
+            "demo_keyframes": int(ep.rows), "first_off_plan": off_at, "off_plan_because": why, "steps": steps}
+
+
+def summarize(episodes: list[dict]) -> dict:
+    out = {}
+    for task in sorted({e["task"] for e in episodes}):
+        eps = [e for e in episodes if e["task"] == task]
+        paired = [s for e in eps for s in e["steps"] if "trans_err_closed_cm" in s]
+        first_steps = [s for e in eps for s in e["steps"][:1] if "trans_err_closed_cm" in s]
+
+        def mean(key, items=paired):
+            return round(float(np.mean([s[key] for s in items])), 3) if items else None
+
+        out[task] = {
+            "success": sum(e["success"] for e in eps) / len(eps), "episodes": len(eps),
+            "off_plan": {str(k): sum(e["first_off_plan"] == k for e in eps) for k in
+                         sorted({e["first_off_plan"] for e in eps if e["first_off_plan"] is not None})},
+            "off_plan_because": {r: sum(e["off_plan_because"] == r for e in eps) for r in
+                                 sorted({e["off_plan_because"] for e in eps if e["off_plan_because"]})},
+            "trans_err_recorded_cm": mean("trans_err_recorded_cm"), "trans_err_closed_cm": mean("trans_err_closed_cm"),
+            "rot_err_recorded_deg": mean("rot_err_recorded_deg"), "rot_err_closed_deg": mean("rot_err_closed_deg"),
+            "first_step_trans_err_closed_cm": mean("trans_err_closed_cm", first_steps),
+            "gripper_dist_cm": mean("gripper_dist_cm"),
+        }
+    return out
+
+
+def plot(episodes: list[dict], path: Path) -> None:
+    tasks = sorted({e["task"] for e in episodes})
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4.5 * len(tasks), 3.5), squeeze=False)
+    for ax, task in zip(axes[0], tasks, strict=True):
+        eps = [e for e in episodes if e["task"] == task]
+        K_ = max(len([s for s in e["steps"] if "trans_err_closed_cm" in s]) for e in eps)
+        for key, label in (("trans_err_recorded_cm", "recorded observation"), ("trans_err_closed_cm", "closed loop")):
+            means = [np.mean([e["steps"][k][key] for e in eps if k < len(e["steps"]) and key in e["steps"][k]])
+                     for k in range(K_)]
+            ax.plot(range(K_), means, marker="o", label=label)
+        ax.set_title(task)
+        ax.set_xlabel("keyframe step")
+        ax.set_ylabel("translation error (cm)")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend()
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+@hydra.main(config_path=".", config_name="diagnose", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    torch.set_num_threads(int(cfg.threads))
+    ckpt = load_training_checkpoint(cfg.checkpoint)
+    run_cfg = ckpt["run_config"]
+    tasks = resolve_tasks(cfg.tasks if cfg.tasks is not None else run_cfg["tasks"])
+    ds = make_data(cfg, ckpt, tasks)
+    policy = load_policy(str(cfg.checkpoint))
+    data = run_cfg["data"]
+    episodes = []
+    for task in tasks:
+        env = make_env(task, cameras=tuple(data["cameras"]), image_size=int(data["image_size"]), nerf_views=0,
+                       max_keyframes=int(cfg.max_keyframes))
+        demos = sorted((e for e in ds.meta.episodes if e.task == task and e.source == "expert"),
+                       key=lambda e: e.index)[: int(cfg.episodes)]
+        for ep in demos:
+            episodes.append(diagnose_episode(policy, env, ds, ep, cfg))
+            print(f"{task} demo {ep.index}: success {episodes[-1]['success']}, off plan at "
+                  f"{episodes[-1]['first_off_plan']} ({episodes[-1]['off_plan_because']})")
+        env.close()
+    out = Path(cfg.out)
+    report = {"checkpoint": str(cfg.checkpoint), "tasks": summarize(episodes), "episodes": episodes}
+    atomic_write_json(out / "diagnose.json", report)
+    plot(episodes, out / "diagnose.png")
+    for task, s in report["tasks"].items():
+        print(f"{task}: success {100 * s['success']:.0f}%, translation error recorded {s['trans_err_recorded_cm']} cm "
+              f"vs closed loop {s['trans_err_closed_cm']} cm; off plan at steps {s['off_plan']} "
+              f"({s['off_plan_because']})")
+
+
+if __name__ == "__main__":
+    main()

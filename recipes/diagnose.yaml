@@ -1,0 +1,19 @@
+# python recipes/diagnose.py checkpoint=PATH tasks=[slide_block_to_color_target] episodes=10 out=diagnose
+checkpoint: ???       # a training checkpoint (bc_multitask's checkpoints/final.pt, a probe's <out>/final.pt)
+tasks: null           # null: the checkpoint's training tasks; or a list / 'train' / a name
+episodes: 10          # training demos per task (their own scenes, first indices first)
+data_dir: null        # null: the demos the checkpoint was trained on (from its run config)
+max_keyframes: 25
+threads: 2
+out: diagnose         # diagnose.json and diagnose.png
+
+hydra:
+  run:
+    dir: .
+  output_subdir: null
+  job:
+    chdir: false
+defaults:
+  - _self_
+  - override hydra/job_logging: none
+  - override hydra/hydra_logging: none
