@@ -18,7 +18,8 @@ import pytest
 import torch
 from fixed_policy import FixedPose
 from nsactor.envs import keys as K
-from nsactor.envs.data import CollectionConfig, EvalConfig, collect_demos, evaluate_policy, load_demos, read_metadata
+from nsactor.envs.data import (CollectionConfig, EvalConfig, collect_demos, collect_labelled_rollouts, evaluate_policy,
+                               load_demos, read_metadata)
 from nsactor.envs.experts import ExpertPolicy, oracle_mix_factory
 from nsactor.envs.keys import EPISODE_ID, INSTRUCTION_ID
 from nsactor.envs.seeding import episode_seeds
@@ -185,6 +186,23 @@ def test_killed_ray_eval_worker_is_replaced_and_its_episode_counted_as_failed(cl
     assert not failed["success"] and "crash" in failed["error"]
     assert all(r["success"] for k, r in eps.items() if k != ("phone_on_base", 1))
     assert res["worker_restarts"] == 1
+
+
+def test_ray_dagger_rollouts_store_the_local_rows(cluster, tmp_path):
+    """Expert-labelled policy rollouts (DAgger) on Ray actors store what local workers store."""
+    factory = functools.partial(oracle_mix_factory, FixedPose, (K.POSITION, K.QUATERNION, K.IGNORE_COLLISIONS))
+    stats = {}
+    for engine in ("local", "ray"):
+        cfg = CollectionConfig(tasks=TASKS, demos_per_task=2, out=str(tmp_path / engine), workers=2, seed=5,
+                               progress=False, engine=engine, ray_address=cluster if engine == "ray" else None,
+                               first_index=10_000, round=0, **SMALL)
+        stats[engine] = collect_labelled_rollouts(cfg, factory)
+    local, remote = read_metadata(tmp_path / "local"), read_metadata(tmp_path / "ray")
+    assert [(e.task, e.index, e.rows, e.source) for e in local.episodes] == \
+        [(e.task, e.index, e.rows, e.source) for e in remote.episodes]
+    assert {e.source for e in remote.episodes} == {"dagger"} and sum(e.rows for e in remote.episodes) >= 4
+    assert remote.checksums == local.checksums  # the same rows, byte for byte
+    assert stats["ray"]["on_plan_fraction"] == stats["local"]["on_plan_fraction"]
 
 
 def test_training_recipe_collects_and_evaluates_on_ray(cluster, tmp_path):
