@@ -10,9 +10,7 @@ from __future__ import annotations
 
 import io
 import os
-import pickle
 import random
-import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -75,7 +73,8 @@ def load_checkpoint(path: str | os.PathLike | bytes) -> dict[str, Any]:
             raise CheckpointError(f"{path}: checkpoint file not found")
     try:
         data = torch.load(source, map_location="cpu", weights_only=True)
-    except (zipfile.BadZipFile, RuntimeError, EOFError, pickle.UnpicklingError, ValueError) as err:
+    except Exception as err:  # noqa: BLE001 - garbage bytes make the (weights-only, code-free) unpickler raise
+        # anything from UnpicklingError to IndexError or KeyError; every one of them means "not a checkpoint"
         raise CheckpointError(f"{path}: not a valid NSactor checkpoint (truncated, corrupted, or it holds objects "
                               f"other than tensors and plain containers): {err}") from err
     if not isinstance(data, dict) or data.get("format_version") != FORMAT_VERSION:

@@ -2,6 +2,7 @@
 
 import json
 import os
+import random
 import signal
 import subprocess
 import sys
@@ -141,9 +142,11 @@ def test_corrupted_checkpoint_gives_a_clear_error(tmp_path):
     with pytest.raises(CheckpointError, match="truncated.pt"):
         load_checkpoint(truncated)
     garbage = tmp_path / "garbage.pt"
-    garbage.write_bytes(os.urandom(256))
-    with pytest.raises(CheckpointError, match="garbage.pt"):
-        load_checkpoint(garbage)
+    rng = random.Random(0)  # seeded: random bytes make the unpickler fail in many ways (IndexError, KeyError, ...)
+    for _ in range(200):
+        garbage.write_bytes(rng.randbytes(256))
+        with pytest.raises(CheckpointError, match="garbage.pt"):
+            load_checkpoint(garbage)
 
 
 class _Evil:

@@ -3,16 +3,15 @@
 import json
 import os
 import shutil
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import psutil
 import pytest
 import torch
+from kill_when import kill_when
 from nsactor.envs import keys as K
 from nsactor.envs import make_env
 from nsactor.envs.data import CollectionConfig, DatasetError, collect_demos, load_demos, read_metadata
@@ -106,20 +105,9 @@ def test_killed_collection_resumes_to_exactly_the_requested_demos(tmp_path):
            "workers=1", "seed=5", f"out={out}", "progress=false", "image_size=32", "nerf_views=2",
            "nerf_image_size=16"]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    deadline = time.time() + 240
-    try:
-        while time.time() < deadline:  # kill as soon as one demo is committed, before the run can finish
-            if (out / "metadata.json").exists() and read_metadata(out).committed_rows > 0:
-                break
-            if proc.poll() is not None:
-                pytest.fail(f"collection ended before it could be killed: {proc.stderr.read().decode()[-2000:]}")
-            time.sleep(0.05)
-        workers = psutil.Process(proc.pid).children(recursive=True)
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    # kill as soon as one demo is committed, before the run can finish
+    workers = kill_when(proc, lambda: (out / "metadata.json").exists() and read_metadata(out).committed_rows > 0,
+                        "collection", poll=0.05)
     # the env workers die with the killed collector instead of lingering as orphans
     _, alive = psutil.wait_procs(workers, timeout=15)
     assert not alive, [p.cmdline()[-1][:80] for p in alive]

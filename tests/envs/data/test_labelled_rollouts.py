@@ -5,10 +5,8 @@ that state's progress; off-plan states are not stored; appending rounds to a dat
 settings are refused with the value named."""
 
 import os
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +14,7 @@ import psutil
 import pytest
 import torch
 from fixed_policy import FixedPose
+from kill_when import kill_when
 from nsactor.envs import keys as K
 from nsactor.envs.data import CollectionConfig, PerturbConfig, collect_labelled_rollouts, load_demos, read_metadata
 from nsactor.envs.data.collection import record_demo, record_labelled_rollout
@@ -148,20 +147,8 @@ def test_appending_rounds_survives_kill_and_resumes(tmp_path):
     first = read_metadata(out)
     assert len(first.episodes) == 8 and {e.source for e in first.episodes} == {"dagger"}
     proc = subprocess.Popen(_append(out, 1, 104), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    deadline = time.time() + 240
-    try:
-        while time.time() < deadline:  # kill once the second round has committed an episode
-            if len(read_metadata(out).episodes) > 8:
-                break
-            if proc.poll() is not None:
-                pytest.fail(f"the round ended before it could be killed: {proc.stderr.read().decode()[-2000:]}")
-            time.sleep(0.02)
-        workers = psutil.Process(proc.pid).children(recursive=True)
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    # kill once the second round has committed an episode
+    workers = kill_when(proc, lambda: len(read_metadata(out).episodes) > 8, "the round")
     psutil.wait_procs(workers, timeout=15)
     killed = read_metadata(out)
     assert 8 < len(killed.episodes) < 16

@@ -18,8 +18,15 @@ import pytest
 import torch
 from fixed_policy import FixedPose
 from nsactor.envs import keys as K
-from nsactor.envs.data import (CollectionConfig, EvalConfig, collect_demos, collect_labelled_rollouts, evaluate_policy,
-                               load_demos, read_metadata)
+from nsactor.envs.data import (
+    CollectionConfig,
+    EvalConfig,
+    collect_demos,
+    collect_labelled_rollouts,
+    evaluate_policy,
+    load_demos,
+    read_metadata,
+)
 from nsactor.envs.experts import ExpertPolicy, oracle_mix_factory
 from nsactor.envs.keys import EPISODE_ID, INSTRUCTION_ID
 from nsactor.envs.seeding import episode_seeds
