@@ -409,6 +409,11 @@ class TrainingClock:
         now = self._pause_t if self._pause_t is not None else time.perf_counter()
         return self.start + now - self._t0 - self._paused
 
+    @property
+    def paused(self) -> float:
+        """Seconds spent paused so far (finished pauses)."""
+        return self._paused
+
 
 def init_distributed(enabled: bool, device: str = "cpu") -> DistributedContext:
     """Join the torchrun process group (gloo on CPU, nccl on CUDA) when ``enabled``; refuses to run without one."""

@@ -61,6 +61,16 @@ def _float(x) -> torch.Tensor:
     return torch.as_tensor(np.asarray(x, dtype=np.float32))
 
 
+def keyframe_action(kf: Keyframe) -> dict[str, torch.Tensor]:
+    """A keyframe as the action fields (what the expert's ``("expert", ...)`` entries and DAgger labels hold)."""
+    return {
+        K.POSITION: _float(kf.position),
+        K.QUATERNION: _float(kf.quaternion),
+        K.GRIPPER_OPEN: torch.tensor([int(kf.gripper_open)], dtype=torch.int64),
+        K.IGNORE_COLLISIONS: torch.tensor([int(kf.ignore_collisions)], dtype=torch.int64),
+    }
+
+
 class PandaKeyframeEnv(EnvBase):
     """A keyframe-action MuJoCo task env.
 
@@ -479,13 +489,7 @@ class PandaKeyframeEnv(EnvBase):
             pos, quat = self.sim.tcp_pose()
             kf = Keyframe(np.clip(pos, SCENE_BOUNDS[:3], SCENE_BOUNDS[3:]), quat, self.sim.gripper_open_cmd, 1)
             valid = False
-        return {
-            K.POSITION: _float(kf.position),
-            K.QUATERNION: _float(kf.quaternion),
-            K.GRIPPER_OPEN: torch.tensor([kf.gripper_open], dtype=torch.int64),
-            K.IGNORE_COLLISIONS: torch.tensor([kf.ignore_collisions], dtype=torch.int64),
-            K.EXPERT_VALID: torch.tensor([valid]),
-        }
+        return {**keyframe_action(kf), K.EXPERT_VALID: torch.tensor([valid])}
 
     def _observe(self, reward: float | None, done: bool, success: bool) -> TensorDict:
         pos, quat = self.sim.tcp_pose()

@@ -29,6 +29,7 @@ from nsactor.agents.nsactor import make_optimizer as make_lamb
 from nsactor.agents.training import (
     DaggerConfig,
     MixedDataset,
+    TrainingClock,
     action_accuracy,
     build_agent,
     data_settings,
@@ -111,13 +112,12 @@ def main(cfg: DictConfig) -> None:
     loss.train()
     step, history, rounds = 0, [], []
     round_starts = dagger.round_starts(budget)  # in seconds of training; rollouts do not count against it
-    paused = 0.0
-    t_train = time.perf_counter()
+    clock = TrainingClock()
     bar = tqdm(total=int(budget), desc="train (s)", disable=not cfg.progress,
                bar_format="{l_bar}{bar}| {n:.0f}/{total}s")
-    while (elapsed := time.perf_counter() - t_train - paused) < budget:
+    while (elapsed := clock.seconds()) < budget:
         if len(rounds) < len(round_starts) and elapsed >= round_starts[len(rounds)]:
-            t_round = time.perf_counter()
+            clock.pause()
             path = run_dir / f"dagger_{len(rounds)}.pt"
             save_training_checkpoint(path, loss=loss, optimizer=optimizer, step=step, cfg=model_cfg, run_cfg=cfg,
                                      sampler_generator=None, metrics={"history": history})
@@ -127,7 +127,7 @@ def main(cfg: DictConfig) -> None:
             print(f"dagger round {stats['round']}: {stats}")
             rows = dataset_for_training(run_dir / "dagger", cfg.train, int(cfg.seed) + len(rounds))
             dataset = MixedDataset(demos, rows, dagger.ratio)
-            paused += time.perf_counter() - t_round
+            clock.resume()
             continue
         lr = learning_rate(cfg.train, step, elapsed / budget)
         total, losses = train_step(loss, optimizer, dataset.sample(), lr)
@@ -140,7 +140,7 @@ def main(cfg: DictConfig) -> None:
             history.append(point)
             bar.set_postfix(loss=f"{float(total):.2f}", acc_trans_fine=f"{float(losses.get('acc_trans_fine', 0)):.2f}")
     bar.close()
-    train_seconds = time.perf_counter() - t_train - paused
+    train_seconds = clock.seconds()
     checkpoint = run_dir / "final.pt"
     save_training_checkpoint(checkpoint, loss=loss, optimizer=optimizer, step=step, cfg=model_cfg, run_cfg=cfg,
                              sampler_generator=None, metrics={"history": history})
@@ -164,7 +164,7 @@ def main(cfg: DictConfig) -> None:
     result |= {"model": model_cfg.to_dict(), "overrides": overrides,
                "train_cfg": OmegaConf.to_container(cfg.train, resolve=True), "tokenizer": tok_info, "history": history,
                "timings": {"data_s": round(t_data, 1), "train_s": round(train_seconds, 1),
-                           "dagger_s": round(paused, 1),
+                           "dagger_s": round(clock.paused, 1),
                            "total_s": round(time.perf_counter() - t0, 1)}, "checkpoint": str(checkpoint)}
     atomic_write_json(out, result)
     brief = {k: result[k] for k in ("steps", "samples_per_second", "step_ms")}

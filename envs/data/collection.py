@@ -19,6 +19,7 @@ from tensordict import TensorDict
 from torchrl.envs.utils import step_mdp
 
 from .. import keys as K
+from ..env import keyframe_action
 from ..experts import ExpertPolicy
 from ..geometry import SCENE_BOUNDS, quat_multiply, quat_to_discrete_euler
 from ..keys import EPISODE_ID, INSTRUCTION_ID, IS_KEYFRAME, NERF_VALID, ROT_BINS
@@ -250,11 +251,7 @@ def record_labelled_rollout(env: MultiTaskEnv, policy, task: str, index: int, se
     i = 0 if on_plan(world_state(e), refs[0], tolerance) else None
     while i is not None and i < len(plan) and observed < max_keyframes:
         observed += 1
-        kf = plan[i]
-        label = TensorDict({K.POSITION: torch.as_tensor(kf.position, dtype=torch.float32),
-                            K.QUATERNION: torch.as_tensor(kf.quaternion, dtype=torch.float32),
-                            K.GRIPPER_OPEN: torch.tensor([int(kf.gripper_open)]),
-                            K.IGNORE_COLLISIONS: torch.tensor([int(kf.ignore_collisions)])}, batch_size=[])
+        label = TensorDict(keyframe_action(plan[i]), batch_size=[])
         rows += _rows_for_step(td.exclude(*_STRINGS), label, None, spec)
         out = env.step(policy(td))
         nxt = out["next"]
