@@ -17,7 +17,7 @@ from torchrl.data.replay_buffers.samplers import RandomSampler, Sampler
 from .. import keys as K
 from ..geometry import SCENE_BOUNDS, discrete_euler_to_quat, in_bounds, quat_multiply, quat_to_discrete_euler
 from ..keys import EPISODE_ID, INSTRUCTION_ID, IS_KEYFRAME, ROT_BINS
-from .storage import INSTRUCTIONS, METADATA, SEMANTICS, DatasetError, open_storage, read_metadata
+from .storage import INSTRUCTIONS, METADATA, SEMANTICS, DatasetError, open_storage, read_metadata, task_ids
 
 
 class TaskUniformSampler(Sampler):
@@ -185,6 +185,11 @@ class DemoDataset:
     def instruction(self, instruction_id: int) -> str:
         return self.instructions[int(instruction_id)]
 
+    @property
+    def task_names(self) -> dict[int, str]:
+        """``task_id`` -> task name (our registry's, or the import's for tasks outside it)."""
+        return {i: t for t, i in task_ids(self.meta).items()}
+
     def sample(self, batch_size: int | None = None) -> TensorDictBase:
         return self.buffer.sample(batch_size)
 
@@ -248,9 +253,11 @@ def load_demos(root: str | os.PathLike, *, batch_size: int | None = None, task_u
         raise DatasetError(f"{root / INSTRUCTIONS}: has {len(instructions)} entries but rows use larger ids")
     mask = torch.ones(len(data), dtype=torch.bool)
     if tasks is not None:
-        from ..registry import task_id
-
-        wanted = torch.tensor([task_id(t) for t in tasks])
+        table = task_ids(meta)
+        unknown = sorted(set(tasks) - set(table))
+        if unknown:
+            raise DatasetError(f"{root}: has no demos of tasks {unknown}; it holds {sorted(table)}")
+        wanted = torch.tensor([table[t] for t in tasks])
         mask &= torch.isin(data[K.TASK_ID].reshape(-1), wanted)
     if keyframes_only:
         mask &= data[IS_KEYFRAME].reshape(-1)

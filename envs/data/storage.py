@@ -211,6 +211,18 @@ class Vocabulary:
             self._saved = len(self.items)
 
 
+def task_ids(meta: Metadata) -> dict[str, int]:
+    """Task name -> the ``task_id`` its rows carry: our registry's index, or for imported tasks outside the registry
+    the id recorded at import (``collection["task_ids"]``)."""
+    table = dict(meta.collection.get("task_ids") or {})
+    missing = sorted({e.task for e in meta.episodes} - set(table))
+    if missing:
+        from ..registry import task_id
+
+        table |= {t: task_id(t) for t in missing}
+    return table
+
+
 def read_metadata(root: str | os.PathLike) -> Metadata:
     root = Path(root)
     path = root / METADATA
@@ -361,6 +373,8 @@ class DemoWriter:
         sees them at once (one page cache); unlike a copy through the mapping, whole pages written by a system call
         are not zero-filled first and take no page fault each (measured: the slice copy cost the driver about 50 ms
         per 11 MB demo)."""
+        if src.numel() == 0:  # e.g. growing a storage before its first commit
+            return
         path = storage.get(_key(name)).filename
         fd = self._fds.get(path)
         if fd is None:
