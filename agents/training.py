@@ -21,7 +21,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 from nsactor.envs import keys as K
-from nsactor.envs import registered_tasks
+from nsactor.envs import resolve_tasks
 from nsactor.envs.data import (
     CollectionConfig,
     DatasetError,
@@ -103,11 +103,48 @@ def collection_config(data_cfg: DictConfig, tasks: list[str], demos_per_task: in
         engine=str(data_cfg.get("engine", "local")), ray_address=ray_address)
 
 
+def imported_dataset(data_cfg: DictConfig) -> Path | None:
+    """``data.dir`` when it holds a dataset imported from RLBench files (``recipes/import_rlbench.py``), else None."""
+    root = Path(data_cfg.dir) if data_cfg.get("dir") else None
+    if root is None or not (root / "metadata.json").exists():
+        return None
+    return root if read_metadata(root).collection.get("source") == "rlbench" else None
+
+
+def dataset_tasks(tasks_cfg, data_cfg: DictConfig) -> list[str]:
+    """The run's tasks: our registry's (``resolve_tasks``), or for an imported dataset its tasks (``train`` /
+    ``all``: every task it holds; a list: checked against it)."""
+    root = imported_dataset(data_cfg)
+    if root is None:
+        return resolve_tasks(tasks_cfg)
+    have = sorted({e.task for e in read_metadata(root).episodes})
+    if isinstance(tasks_cfg, str) and tasks_cfg in ("train", "all"):
+        return have
+    wanted = [tasks_cfg] if isinstance(tasks_cfg, str) else [str(t) for t in tasks_cfg]
+    unknown = sorted(set(wanted) - set(have))
+    if unknown:
+        raise ValueError(f"tasks {unknown} are not in the imported dataset {root} (it holds {have})")
+    return wanted
+
+
 def make_dataset(data_cfg: DictConfig, tasks: list[str], demos_per_task: int, seed: int, progress: bool = True,
                  ray_address: str | None = None, settings: dict | None = None):
-    """Collect the missing demos (resumable) and return the dataset folder."""
+    """Collect the missing demos (resumable) and return the dataset folder. An imported RLBench dataset is used as
+    it is (nothing can be collected for it): it must hold ``demos_per_task`` episodes of every task."""
     settings = settings or {k: data_cfg[k] for k in ("nerf_views", "augment_every")}
     root = dataset_dir(data_cfg, tasks, demos_per_task, seed, settings)
+    if imported_dataset(data_cfg) is not None:
+        meta = read_metadata(root)
+        have = meta.to_json()["demos_per_task"]
+        short = {t: have.get(t, 0) for t in tasks if have.get(t, 0) < demos_per_task}
+        if short:
+            raise DatasetError(f"{root}: the imported dataset holds {short} episodes, fewer than demos_per_task="
+                               f"{demos_per_task}; lower demos_per_task or import more episodes")
+        if int(settings["nerf_views"]) > 0:
+            raise DatasetError(f"{root}: imported RLBench data have no neural-field views, and this model's "
+                               f"rendering loss needs {settings['nerf_views']} (the paper preset); use "
+                               f"model.preset=cpu or model.overrides.field.lambda_recon=0")
+        return root
     need = True
     if (root / "metadata.json").exists():
         try:
@@ -529,6 +566,22 @@ def train_step(loss: NSactorLoss, optimizer, batch, lr: float,
     return total.detach(), losses.detach()
 
 
+def heldout_accuracy(actor: NSactorActor, root: Path, tasks: list[str], demos_per_task: int,
+                     heldout_demos: int) -> dict:
+    """:func:`action_accuracy` on the keyframes of the episodes after the training split (per-task indices
+    ``demos_per_task .. demos_per_task + heldout_demos - 1``): what an imported dataset reports where the closed loop
+    cannot run."""
+    if heldout_demos <= 0:
+        return {"rows": 0, "note": "eval.heldout_demos is 0"}
+    try:
+        rows = load_demos(root, tasks=tasks, keyframes_only=True, verify=False,
+                          episodes=range(demos_per_task, demos_per_task + heldout_demos))
+    except DatasetError:
+        return {"rows": 0, "note": f"no held-out episodes: {root} holds only the {demos_per_task} training "
+                                   f"episodes per task"}
+    return action_accuracy(actor, rows)
+
+
 # --------------------------------------------------------------------------------------------
 # accuracy of the greedy policy on demo rows (no teacher forcing)
 # --------------------------------------------------------------------------------------------
@@ -564,6 +617,6 @@ def action_accuracy(actor: NSactorActor, dataset, batch_size: int = 32) -> dict:
             "rows": int(mask.sum())}
 
     task_ids = data.get(K.TASK_ID).reshape(-1)
-    names_by_id = registered_tasks()
+    names_by_id = dataset.task_names
     per_task = {names_by_id[int(t)]: summary(task_ids == t) for t in torch.unique(task_ids)}
     return summary(torch.ones(len(hits), dtype=torch.bool)) | {"tasks": per_task}

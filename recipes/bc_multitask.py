@@ -33,6 +33,9 @@ from nsactor.agents.training import (
     data_parallel,
     data_settings,
     dataset_for_training,
+    dataset_tasks,
+    heldout_accuracy,
+    imported_dataset,
     init_distributed,
     learning_rate,
     load_policy,
@@ -45,7 +48,7 @@ from nsactor.agents.training import (
     save_training_checkpoint,
     train_step,
 )
-from nsactor.envs import eval_only_tasks, resolve_tasks
+from nsactor.envs import eval_only_tasks, registered_tasks
 from nsactor.envs.data import EvalConfig, evaluate_policy
 from nsactor.envs.data.io import atomic_write_json
 from omegaconf import DictConfig, OmegaConf
@@ -100,7 +103,8 @@ def main(cfg: DictConfig) -> None:
     out = Path(cfg.out)
     (out / "checkpoints").mkdir(parents=True, exist_ok=True)
     last = out / "checkpoints" / "last.pt"
-    tasks = resolve_tasks(cfg.tasks)
+    tasks = dataset_tasks(cfg.tasks, cfg.data)  # an imported RLBench dataset brings its own tasks
+    imported = imported_dataset(cfg.data)
     timings = {}
 
     model_cfg = model_config(cfg.model, cfg.data.cameras)
@@ -237,14 +241,25 @@ def main(cfg: DictConfig) -> None:
         return
 
     t_eval = time.perf_counter()
-    if int(cfg.eval.episodes_per_task) > 0:
-        res = evaluate(final, cfg, tasks, int(cfg.eval.episodes_per_task), out, rerun_mode(cfg.rerun))
+    eval_tasks, heldout = tasks, None
+    if imported is not None:
+        # the closed loop needs the task's simulator: ours has only the registered tasks (the others need RLBench)
+        eval_tasks = [t for t in tasks if t in registered_tasks()]
+        skipped = [t for t in tasks if t not in eval_tasks]
+        if skipped:
+            print(f"closed-loop evaluation skipped for {skipped}: not in our MuJoCo suite (evaluating them needs "
+                  f"RLBench and CoppeliaSim); per-head accuracy on held-out imported episodes is reported instead")
+        heldout = heldout_accuracy(actor, imported, tasks, int(cfg.demos_per_task), int(cfg.eval.heldout_demos))
+        print(f"held-out imported episodes, per-head accuracy: {json.dumps(heldout)}")
+    if int(cfg.eval.episodes_per_task) > 0 and eval_tasks:
+        res = evaluate(final, cfg, eval_tasks, int(cfg.eval.episodes_per_task), out, rerun_mode(cfg.rerun))
     else:  # training only (e.g. tests); eval.json records that nothing was evaluated
         res = {"tasks": {}, "mean_success": float("nan"), "episodes_per_second": 0.0, "episodes": [],
                "failed_by_error": [], "checkpoint": str(final)}
     res["seed"] = int(cfg.eval.seed)
     gen = None
-    gen_tasks = eval_only_tasks() if cfg.eval.generalization and int(cfg.eval.episodes_per_task) > 0 else []
+    gen_tasks = eval_only_tasks() if cfg.eval.generalization and int(cfg.eval.episodes_per_task) > 0 \
+        and imported is None else []
     if gen_tasks and int(cfg.eval.generalization_episodes) > 0:
         gen = evaluate(final, cfg, gen_tasks, int(cfg.eval.generalization_episodes), out, rerun_mode(cfg.rerun))
         res["generalization"] = {t: r for t, r in gen["tasks"].items()}
@@ -254,7 +269,7 @@ def main(cfg: DictConfig) -> None:
     atomic_write_json(out / "eval.json", {k: res[k] for k in ("checkpoint", "seed", "tasks", "mean_success",
                                                                "episodes_per_second")} | {
         "generalization": res.get("generalization", {}), "timings": timings, "episodes": res["episodes"],
-        "failed_by_error": res["failed_by_error"]})
+        "failed_by_error": res["failed_by_error"]} | ({"heldout_accuracy": heldout} if heldout is not None else {}))
     if logger is not None:
         logger.log_metrics({"eval/mean_success": res["mean_success"]}, step=step)
 
@@ -266,8 +281,10 @@ def main(cfg: DictConfig) -> None:
            "data": settings | {"perturb": OmegaConf.to_container(cfg.data.get("perturb") or {}, resolve=True)},
            "episodes_per_task": int(cfg.eval.episodes_per_task),
            "generalization_episodes": int(cfg.eval.generalization_episodes), "tokenizer": tok_info}
+    if imported is not None:
+        run |= {"data_source": {"rlbench": str(imported)}, "heldout_accuracy": heldout}
     atomic_write_json(out / "run.json", run)
-    (out / "results.md").write_text(results_markdown([run]) + _timing_note(timings))
+    (out / "results.md").write_text(results_markdown([run]) + _heldout_note(heldout) + _timing_note(timings))
     bar_chart([run], out / "success_per_task.png")
     if cfg.logger.backend == "csv":
         series = read_csv_logger(out / "logs")
@@ -283,6 +300,18 @@ def main(cfg: DictConfig) -> None:
     print(results_markdown([run]).split("## Table II")[0])
     print(f"total wall time {timings['total_s'] / 60:.1f} min (data {timings['data_s']:.0f} s, tokenizer "
           f"{timings['tokenizer_s']:.0f} s, train {timings['train_s']:.0f} s, eval {timings['eval_s']:.0f} s)")
+
+
+def _heldout_note(heldout: dict | None) -> str:
+    """Imported RLBench data: per-head accuracy of the greedy policy on the held-out episodes, per task."""
+    if not heldout or not heldout.get("rows"):
+        return ""
+    cols = ("trans_1cm", "trans_2cm", "rot_5deg", "rot_10deg", "gripper", "collision")
+    lines = ["", "## Held-out imported episodes: per-head accuracy of the greedy policy (keyframes)", "",
+             "| Task | rows | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]
+    for name, r in [*heldout["tasks"].items(), ("all", heldout)]:
+        lines.append(f"| {name} | {r['rows']} | " + " | ".join(f"{100 * r[c]:.0f}%" for c in cols) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def _timing_note(t: dict) -> str:

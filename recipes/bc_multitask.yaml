@@ -75,6 +75,8 @@ eval:                         # -> nsactor.envs.data.evaluation.evaluate_policy
   generalization_episodes: 20
   max_keyframes: 25
   engine: local               # local worker processes | ray (Ray actors at ray.address; same outcomes)
+  heldout_demos: 5            # imported RLBench data (data.dir): per-head accuracy on the episodes after the
+                              # training split (closed loop runs only for tasks in our suite)
 
 ray:
   address: null               # data.engine / eval.engine = ray: a cluster's head HOST:PORT; null = a local Ray

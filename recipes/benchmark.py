@@ -6,12 +6,20 @@
 19 neural-field views with semantics), ``keyframe_exec_ms`` (median wall time of one expert keyframe),
 ``ik_solve_ms`` (one goal IK), ``physics_steps_per_s`` and the median / p95 / max TCP pose error after executing
 random reachable keyframes, plus a per-task breakdown and the worst task.
+
+``suite=rlbench`` measures the RLBench data path: it collects ``rlbench.demos_per_task`` demos per task (128 px),
+exports them in the PerAct layout with RLBench's five cameras (``export_episodes_per_s``, ``export_mb_per_episode``),
+then imports the front camera with 1 and 2 workers (``import_episodes_per_s``; spawn start-up included, as a user
+sees it). ``rlbench.src=DIR`` imports an existing RLBench folder instead (no collection, no export).
 """
 
 from __future__ import annotations
 
 import platform
+import shutil
+import tempfile
 import time
+from pathlib import Path
 
 import hydra
 import numpy as np
@@ -68,18 +76,52 @@ def sim_suite(cfg: DictConfig, seed: int) -> dict:
     }
 
 
+def rlbench_suite(cfg: DictConfig, seed: int) -> dict:
+    from nsactor.envs.data import CollectionConfig, collect_demos
+    from nsactor.envs.data.rlbench_export import ExportConfig, export_rlbench
+    from nsactor.envs.data.rlbench_import import ImportConfig, import_rlbench
+
+    tmp = Path(tempfile.mkdtemp(prefix="nsactor_rlbench_bench_"))
+    try:
+        out: dict = {}
+        src = Path(cfg.src) if cfg.src else tmp / "rlbench"
+        if not cfg.src:
+            tasks = resolve_tasks(cfg.tasks)
+            collect_demos(CollectionConfig(tasks=tasks, demos_per_task=int(cfg.demos_per_task), out=str(tmp / "ours"),
+                                           workers=2, seed=seed, image_size=int(cfg.image_size), nerf_views=0,
+                                           progress=False))
+            ex = export_rlbench(ExportConfig(src=str(tmp / "ours"), out=str(src), workers=int(cfg.export_workers),
+                                             progress=False))
+            size = sum(f.stat().st_size for f in src.rglob("*") if f.is_file())
+            out |= {"export_episodes_per_s": ex["episodes_per_second"], "export_workers": int(cfg.export_workers),
+                    "export_mb_per_episode": size / 1e6 / max(len(ex["episodes"]), 1),
+                    "frames_per_episode": float(np.mean([e["frames"] for e in ex["episodes"]]))}
+        for w in cfg.import_workers:
+            dst = tmp / f"imported_{w}"
+            res = import_rlbench(ImportConfig(src=str(src), out=str(dst), cameras=tuple(cfg.cameras), workers=int(w),
+                                              progress=False))
+            out[f"import_episodes_per_s_w{w}"] = res["episodes_per_second"]
+            out["import_episodes"] = res["imported"]
+            shutil.rmtree(dst)
+        return out
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
 @hydra.main(config_path=".", config_name="benchmark", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     report = {"machine": {"platform": platform.platform(), "torch_threads": torch.get_num_threads()},
               "time": time.strftime("%Y-%m-%d %H:%M:%S")}
-    if cfg.suite not in ("sim", "model", "all"):
-        raise ValueError(f"suite must be one of sim, model, all; got {cfg.suite!r}")
+    if cfg.suite not in ("sim", "model", "rlbench", "all"):
+        raise ValueError(f"suite must be one of sim, model, rlbench, all; got {cfg.suite!r}")
     if cfg.suite in ("sim", "all"):
         report.update(sim_suite(cfg.sim, int(cfg.seed)))
     if cfg.suite in ("model", "all"):
         from nsactor.agents.benchmarks import model_suite
 
         report.update(model_suite(cfg.model, int(cfg.seed)))
+    if cfg.suite == "rlbench":  # not part of "all": it writes a few hundred MB of PNGs
+        report.update(rlbench_suite(cfg.rlbench, int(cfg.seed)))
     summary = {k: v for k, v in report.items() if isinstance(v, (int, float))}
     for k, v in summary.items():
         print(f"{k:>24}: {v:.3f}")

@@ -1,5 +1,5 @@
 # python recipes/benchmark.py suite=sim out=bench_sim.json
-suite: sim            # sim | model | all
+suite: sim            # sim | model | all (sim + model) | rlbench
 out: null
 seed: 0
 sim:
@@ -13,6 +13,14 @@ model:
   batch_size: 8         # the default training batch of bc_multitask
   repeats: 10           # the median of this many timed calls (time_call)
   paper_forward: true  # one no-grad paper-preset forward at batch 1 on the CPU (tens of seconds, several GB)
+rlbench:                # the RLBench data path: collect -> export (5 cameras) -> import
+  src: null             # an existing RLBench folder: import it only
+  tasks: [slide_block_to_color_target, phone_on_base]
+  demos_per_task: 10
+  image_size: 128       # RLBench's and PerAct's
+  export_workers: 1
+  import_workers: [1, 2]
+  cameras: [front]      # imported cameras
 
 hydra:
   run:

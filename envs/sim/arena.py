@@ -40,6 +40,10 @@ STATIC_CAMERAS = (
     CameraSpec("left_shoulder", eye=(-0.45, 0.62, 1.72), target=(0.35, -0.05, 0.78), fovy=50.0),
     CameraSpec("right_shoulder", eye=(-0.45, -0.62, 1.72), target=(0.35, 0.05, 0.78), fovy=50.0),
 )
+# RLBench's fifth camera: stored in its datasets, used by no policy here (only the RLBench exporter renders it).
+# Pose of RLBench's cam_overhead as found in PerAct's data (rlbench-format.md section 3.3: eye (-0.175, 0, 2.43),
+# optical axis (0.423, 0, -0.906), 40 deg field of view); the target is where that axis meets the table.
+OVERHEAD_CAMERA = CameraSpec("overhead", eye=(-0.175, 0.0, 2.43), target=(0.609, 0.0, 0.75), fovy=40.0)
 
 
 def nerf_ring(num_views: int = 19, radius: float = 1.25, center=(0.2, 0.0, 0.8), heights=(0.45, 0.8),
@@ -108,7 +112,7 @@ def build_arena(config: ArenaConfig | None = None) -> mjcf.RootElement:
                       pos=leg_pos, size=(0.03, 0.03, (TABLE_HEIGHT - 0.04) / 2), rgba=(0.45, 0.38, 0.30, 1.0),
                       contype=0, conaffinity=0, group=0)
 
-    for spec in STATIC_CAMERAS + nerf_ring(config.nerf_views) + tuple(config.extra_cameras):
+    for spec in STATIC_CAMERAS + (OVERHEAD_CAMERA,) + nerf_ring(config.nerf_views) + tuple(config.extra_cameras):
         root.worldbody.add("camera", name=spec.name, pos=spec.eye, quat=camera_quat_mujoco(spec.eye, spec.target),
                            fovy=spec.fovy)
     # The PerAct scene bounds, visible only in debug renders (group 5 is hidden by default).
