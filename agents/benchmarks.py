@@ -109,10 +109,12 @@ def model_suite(cfg, seed: int = 0) -> dict:
     actor.eval()
     one = batch[:1].clone()
     with torch.no_grad():
-        actor.cached_inference = True
+        # the switch is the network's (an attribute set on the actor was read by nothing: both figures were cached)
+        actor.net.use_kv_cache = True
         out["infer_ms_kv"] = time_call(lambda: actor(one.clone()), int(cfg.repeats))
-        actor.cached_inference = False
+        actor.net.use_kv_cache = False
         out["infer_ms_nokv"] = time_call(lambda: actor(one.clone()), int(cfg.repeats))
+        actor.net.use_kv_cache = True
     out["batch_size"] = int(cfg.batch_size)
 
     # paper preset: build, count, one no-grad forward at batch 1
