@@ -33,6 +33,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .conv import Conv3d
+
 
 @dataclass
 class UNet3DConfig:
@@ -90,7 +92,7 @@ class _ConvNormAct(nn.Module):
     def __init__(self, cfg: UNet3DConfig, c_in: int, c_out: int, stride: int = 1):
         super().__init__()
         # No conv bias when a norm follows (it would be cancelled), as GNFactor's ConvBnReLU3D.
-        self.conv = nn.Conv3d(c_in, c_out, 3, stride=stride, padding=1, bias=cfg.norm == "none")
+        self.conv = Conv3d(c_in, c_out, 3, stride=stride, padding=1, bias=cfg.norm == "none")
         self.norm_act = _NormAct(cfg, c_out)
 
     def forward(self, x: torch.Tensor, film=None) -> torch.Tensor:
@@ -136,7 +138,7 @@ class UNet3D(nn.Module):
         self.up1 = _UpNormAct(cfg, c2, c1)
         self.up0 = _UpNormAct(cfg, c1, c0)
         # 3. 1x1x1 head
-        self.head = nn.Conv3d(c0, cfg.out_channels, 1)
+        self.head = Conv3d(c0, cfg.out_channels, 1)
         # 4. FiLM: one (gamma, beta) pair per normalized layer, from one linear map of the condition
         self._film_widths = [c0, c1, c1, c2, c2, c3, c3, c2, c1, c0]
         self.film = nn.Linear(cfg.cond_dim, 2 * sum(self._film_widths)) if cfg.cond_dim else None

@@ -1,0 +1,30 @@
+"""``Conv3d``: an ``nn.Conv3d`` that runs oneDNN (MKL-DNN) at batch 1 on the CPU.
+
+PyTorch picks its native im2col convolution over oneDNN for a float32 CPU input with batch 1, a kernel of at most
+3 and ``N * C * D * H <= 20480`` ("for some case, native is faster", ``ConvUtils.h``). That is every 3x3(x3) conv of
+our encoders when the policy acts (batch 1). Measured on the 2-core host (median of 50, 2 threads): a 3x3x3 conv of
+[1, 32, 16^3] took 6.0 ms native and 1.3 ms in oneDNN, [1, 16, 32^3] with stride 2 6.6 ms against 1.6 ms, a 2D 3x3
+[1, 64, 16^2] 0.48 against 0.32 ms; 1x1 kernels were as fast or faster native (0.08 against 0.18 ms), so they keep
+PyTorch's choice. In the whole policy the tokenizer's many small 2D convs got slower in oneDNN (its reorders: the
+branch went from 18 to 28 ms), so only the 3D encoders use this class. The outputs equal the native ones to float32
+rounding (a test checks). Batches above 1 already run oneDNN and are unchanged. Same parameters and state-dict keys
+as ``nn.Conv3d``.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+def _onednn_at_batch_1(conv: nn.modules.conv._ConvNd, x: torch.Tensor) -> bool:
+    return (x.shape[0] == 1 and x.device.type == "cpu" and x.dtype == torch.float32 and not x.is_mkldnn
+            and conv.padding_mode == "zeros" and not isinstance(conv.padding, str) and max(conv.kernel_size) > 1
+            and torch.backends.mkldnn.is_available() and torch.backends.mkldnn.enabled)
+
+
+class Conv3d(nn.Conv3d):
+    def _conv_forward(self, input, weight, bias):
+        if _onednn_at_batch_1(self, input):
+            return torch.mkldnn_convolution(input, weight, bias, self.padding, self.stride, self.dilation, self.groups)
+        return super()._conv_forward(input, weight, bias)
