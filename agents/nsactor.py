@@ -62,6 +62,7 @@ from torchrl.objectives import LossModule
 from . import keys as A
 
 VOLUME = "volume"  # [B, C, D, D, D] coarse encoder output v (read by the reconstruction loss)
+VOLUME_NS = "volume_ns"  # [B, C, D, D, D] the next-scale branch's refinement v_ns (predictor="var"; diagnostics)
 PREDICTORS = ("var", "none")
 LOSS_KEYS = (A.LOSS_TRANS, A.LOSS_ROT, A.LOSS_OPEN, A.LOSS_COLLIDE, A.LOSS_RECON, A.LOSS_TOKEN)
 # Version of the model's parameter layout and config schema inside checkpoints; bump when either changes.
@@ -390,7 +391,7 @@ class NSactorNet(nn.Module):
             keys += [A.Q_TRANS_FINE, A.FINE_BOX]
         keys += [A.Q_ROT, A.Q_OPEN, A.Q_COLLIDE, VOLUME, A.VOXELS]
         if self.cfg.predictor == "var":
-            keys += [A.TOKEN_LOGITS, A.TOKEN_TARGETS]
+            keys += [A.TOKEN_LOGITS, A.TOKEN_TARGETS, VOLUME_NS]
         return keys
 
     def train(self, mode: bool = True):
@@ -469,7 +470,7 @@ class NSactorNet(nn.Module):
         cond = self.cond(torch.cat([lang, proprio], dim=-1)) if cfg.cond_dim else None
         voxels = self.voxelizer(points, colors)
         v = self.encoder(voxels, cond)
-        logits = targets = None
+        logits = targets = v_ns = None
         field_ = v
         if cfg.predictor == "var":
             cached = self.use_kv_cache and not self.training
@@ -504,7 +505,7 @@ class NSactorNet(nn.Module):
         q_rot, q_open, q_collide = self.heads.actions(fields, index, lang, proprio, current_rot_bins)
         outs = [q_trans] + ([q_fine, box] if q_fine is not None else []) + [q_rot, q_open, q_collide, v, voxels]
         if logits is not None:
-            outs += [logits, targets]
+            outs += [logits, targets, v_ns]
         return tuple(outs)
 
 
@@ -579,8 +580,8 @@ class NSactorActor(TensorDictSequential):
             raise KeyError(f"{A.TARGET_POSITION!r} is the loss's teacher-forcing input; it must not reach the policy")
         td = super().forward(td, *args, **kwargs)
         if not self.training:
-            drop = [VOLUME, A.TOKEN_LOGITS, A.TOKEN_TARGETS, A.Q_ROT, A.Q_OPEN, A.Q_COLLIDE, A.LANG_EMBEDDING,
-                    A.POINT_CLOUD, A.POINT_COLORS, A.CURRENT_ROT_BINS]
+            drop = [VOLUME, VOLUME_NS, A.TOKEN_LOGITS, A.TOKEN_TARGETS, A.Q_ROT, A.Q_OPEN, A.Q_COLLIDE,
+                    A.LANG_EMBEDDING, A.POINT_CLOUD, A.POINT_COLORS, A.CURRENT_ROT_BINS]
             if not self.record_visuals:
                 drop += [A.VOXELS, A.Q_TRANS, A.Q_TRANS_FINE, A.FINE_BOX]
             td = td.exclude(*drop)
@@ -730,6 +731,10 @@ class NSactorLoss(LossModule):
                 "acc_collide": (q_collide.argmax(-1) == collide_label).float().mean(),
             }
             diag |= {f"recon_{n}": v for n, v in parts.items()}
+            if A.TOKEN_LOGITS in td.keys():  # where the branch's signal goes (issue 17)
+                diag["acc_token"] = (td.get(A.TOKEN_LOGITS).argmax(-1) == td.get(A.TOKEN_TARGETS)).float().mean()
+                v, v_ns = td.get(VOLUME).flatten(1), td.get(VOLUME_NS).flatten(1)
+                diag["vns_ratio"] = (v_ns.norm(dim=-1) / v.norm(dim=-1).clamp_min(1e-12)).mean()  # |v_ns| / |v|
         return TensorDict({**losses, **diag}, batch_size=[])
 
     def _trans_target(self, label_B: torch.Tensor, D: int) -> torch.Tensor:

@@ -42,6 +42,7 @@ from nsactor.modules.vqvae import MultiScaleVQVAE
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict, TensorDictBase
 
+from . import keys as A
 from .checkpoint import CheckpointError, load_checkpoint, rng_state, save_checkpoint
 from .nsactor import (
     MODEL_SCHEMA_VERSION,
@@ -580,6 +581,58 @@ def heldout_accuracy(actor: NSactorActor, root: Path, tasks: list[str], demos_pe
         return {"rows": 0, "note": f"no held-out episodes: {root} holds only the {demos_per_task} training "
                                    f"episodes per task"}
     return action_accuracy(actor, rows)
+
+
+# --------------------------------------------------------------------------------------------
+# where the next-scale branch's signal goes (issue 17)
+# --------------------------------------------------------------------------------------------
+@torch.no_grad()
+def branch_signal(actor: NSactorActor, dataset, other_instructions: list[str], batch_size: int = 16) -> dict:
+    """On every row of ``dataset`` (unaugmented, greedy, no teacher forcing): the size of the branch's refinement
+    against the encoder's volume (``|v_ns| / |v|``), the transformer's token accuracy on the observation's own token
+    pyramid, and how much ``v_ns``, ``v`` and the chosen action change when the row's instruction is replaced by each
+    of ``other_instructions`` (relative L2 change of the volumes; the fraction of rows whose translation voxel, rotation
+    bins or gripper change). A branch that reads the instruction changes ``v_ns`` more than the FiLM-conditioned
+    encoder changes ``v``."""
+    from .nsactor import VOLUME, VOLUME_NS
+
+    if actor.cfg.predictor != "var":
+        raise ValueError(f"branch_signal needs predictor='var', the actor has {actor.cfg.predictor!r}")
+    was_training = actor.training
+    actor.eval()
+    qnet = actor[0]  # PrepareInputs -> NSactorNet, its outputs kept (the actor drops them at inference)
+    data, names = dataset.data, dataset.instructions
+    ratios, token_hits, rows = [], [], 0
+    change = {t: {"v_ns": [], "v": [], "trans": [], "rot": [], "open": []} for t in other_instructions}
+
+    def run(b, texts):
+        b = b.exclude(K.ACTION, A.LANG_EMBEDDING).clone()
+        b.set(K.INSTRUCTION, texts)
+        return qnet(b)
+
+    for i in range(0, len(data), batch_size):
+        b = data[i:i + batch_size]
+        own = [names[j] for j in b.get(INSTRUCTION_ID).reshape(-1).tolist()]
+        out = run(b, own)
+        v, v_ns = out.get(VOLUME).flatten(1), out.get(VOLUME_NS).flatten(1)
+        ratios.append(v_ns.norm(dim=-1) / v.norm(dim=-1).clamp_min(1e-12))
+        token_hits.append((out.get(A.TOKEN_LOGITS).argmax(-1) == out.get(A.TOKEN_TARGETS)).float().mean(-1))
+        rows += len(own)
+        key = A.Q_TRANS_FINE if A.Q_TRANS_FINE in out.keys() else A.Q_TRANS
+        for t in other_instructions:
+            alt = run(b, [t] * len(own))
+            for name, vol in (("v_ns", VOLUME_NS), ("v", VOLUME)):
+                a, o = alt.get(vol).flatten(1), out.get(vol).flatten(1)
+                change[t][name].append((a - o).norm(dim=-1) / o.norm(dim=-1).clamp_min(1e-12))
+            change[t]["trans"].append((alt.get(key).flatten(1).argmax(-1) != out.get(key).flatten(1).argmax(-1))
+                                      .float())
+            change[t]["rot"].append((alt.get(A.Q_ROT).argmax(-1) != out.get(A.Q_ROT).argmax(-1)).any(-1).float())
+            change[t]["open"].append((alt.get(A.Q_OPEN).argmax(-1) != out.get(A.Q_OPEN).argmax(-1)).float())
+    actor.train(was_training)
+    return {"rows": rows, "vns_ratio": round(float(torch.cat(ratios).mean()), 4),
+            "token_accuracy": round(float(torch.cat(token_hits).mean()), 4),
+            "instruction_change": {t: {k: round(float(torch.cat(v).mean()), 4) for k, v in c.items()}
+                                   for t, c in change.items()}}
 
 
 # --------------------------------------------------------------------------------------------

@@ -136,7 +136,7 @@ def main(cfg: DictConfig) -> None:
         bar.refresh()
         if step % int(cfg.train.log_every) == 0:
             point = {"step": step, "seconds": round(elapsed, 1), "loss": round(float(total), 4)} | {
-                k: round(float(v), 4) for k, v in losses.items() if k.startswith(("loss_", "acc_"))}
+                k: round(float(v), 4) for k, v in losses.items() if k.startswith(("loss_", "acc_", "vns_"))}
             history.append(point)
             bar.set_postfix(loss=f"{float(total):.2f}", acc_trans_fine=f"{float(losses.get('acc_trans_fine', 0)):.2f}")
     bar.close()

@@ -228,3 +228,21 @@ def test_cpu_preset_overfits_eight_transitions(demos, encoder, predictor):
             hit = step
             break
     assert hit is not None, f"accuracies after 300 steps: {accs}"
+
+
+def test_branch_signal_measures_the_refinement_tokens_and_instruction_changes(demos, encoder):
+    from nsactor.agents.training import branch_signal
+
+    ds = load_demos(demos, keyframes_only=True)
+    _, actor, loss = _agent(encoder, ds)
+    with torch.no_grad():
+        actor.net.expander.expand.weight.normal_(0, 0.1)  # v_ns starts at zero; give it a size
+        out = loss(ds.sample(4))
+    assert 0 <= float(out["acc_token"]) <= 1 and float(out["vns_ratio"]) > 0  # the training diagnostics
+    res = branch_signal(actor, ds, ["put the phone on the base", "slide the block to blue target"])
+    assert res["rows"] == len(ds.data) and res["vns_ratio"] > 0 and 0 <= res["token_accuracy"] <= 1
+    for change in res["instruction_change"].values():
+        assert change["v_ns"] >= 0 and change["v"] >= 0 and 0 <= change["trans"] <= 1
+    assert actor.training  # left as it was
+    with pytest.raises(ValueError, match="predictor='var'"):
+        branch_signal(_agent(encoder, ds, predictor="none")[1], ds, ["x"])
