@@ -27,13 +27,16 @@ both conventions give the same world points.
 from __future__ import annotations
 
 import codecs
+import contextlib
 import importlib
 import importlib.util
 import io
+import multiprocessing
 import os
 import pickle
 import re
 import shutil
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -451,3 +454,19 @@ def write_episode(path: str | os.PathLike, demo: Demo, descriptions: list[str], 
     if path.exists():
         shutil.rmtree(path)
     os.replace(tmp, path)
+
+
+@contextlib.contextmanager
+def ordered_results(fn, jobs: list, workers: int, start_method: str):
+    """``fn`` over ``jobs``, results in job order: in ``workers`` processes started with ``start_method``, or in
+    this process for one worker or one job (the import and the export)."""
+    pool = None
+    try:
+        if workers > 1 and len(jobs) > 1:
+            pool = ProcessPoolExecutor(min(workers, len(jobs)), mp_context=multiprocessing.get_context(start_method))
+            yield pool.map(fn, jobs, chunksize=1)
+        else:
+            yield map(fn, jobs)
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)

@@ -21,9 +21,7 @@ No masks are written. ``out/export.json`` lists every episode with its seed, fra
 from __future__ import annotations
 
 import json
-import multiprocessing
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -52,6 +50,7 @@ from .rlbench import (
     Observation,
     encode_depth,
     opencv_to_rlbench,
+    ordered_results,
     write_episode,
 )
 from .storage import DatasetError, open_storage, read_metadata
@@ -239,20 +238,13 @@ def export_rlbench(cfg: ExportConfig) -> dict:
                                     f"episode{j['number']}").is_dir()]
     records = []
     bar = tqdm(total=len(todo), desc="export", disable=not cfg.progress)
-    pool = None
-    try:
-        if cfg.workers > 1 and len(todo) > 1:
-            pool = ProcessPoolExecutor(min(cfg.workers, len(todo)), mp_context=multiprocessing.get_context("spawn"))
-            results = pool.map(export_episode, todo, chunksize=1)
-        else:
-            results = map(export_episode, todo)
-        for rec in results:
-            records.append(rec)
-            bar.update(1)
+    try:  # spawned workers: each builds its own GL context
+        with ordered_results(export_episode, todo, cfg.workers, "spawn") as results:
+            for rec in results:
+                records.append(rec)
+                bar.update(1)
     finally:
         bar.close()
-        if pool is not None:
-            pool.shutdown(cancel_futures=True)
     seconds = time.perf_counter() - t0
     previous = {}
     if (out / EXPORT_JSON).exists():

@@ -28,9 +28,7 @@ their reasons).
 from __future__ import annotations
 
 import json
-import multiprocessing
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -46,7 +44,7 @@ from ..registry import registered_tasks
 from ..sim.robot import FINGER_MAX
 from .io import atomic_write_json
 from .keyframes import discover_keyframes
-from .rlbench import EpisodeRef, RLBenchEpisode, find_episodes, read_episode, rlbench_to_opencv
+from .rlbench import EpisodeRef, RLBenchEpisode, find_episodes, ordered_results, read_episode, rlbench_to_opencv
 from .storage import METADATA, DatasetError, DatasetSpec, DemoWriter, read_metadata
 
 IMPORT_JSON = "import.json"
@@ -276,37 +274,30 @@ def import_rlbench(cfg: ImportConfig) -> dict:
 
     bar = tqdm(total=len(jobs), desc="import", disable=not cfg.progress)
     imported, rows_added = 0, 0
-    pool = None
     try:
-        if cfg.workers > 1 and len(jobs) > 1:
-            # forked workers start at once (spawned ones re-import torch: about 8 s each, measured); they run numpy and
-            # PIL only (episode_arrays), never torch, so forking this process is safe
-            pool = ProcessPoolExecutor(min(cfg.workers, len(jobs)), mp_context=multiprocessing.get_context("fork"))
-            results = pool.map(_convert, jobs, chunksize=1)
-        else:
-            results = map(_convert, jobs)
-        for n, arrays, record in results:  # in job order: the storage is the same for any number of workers
-            ref = todo[n]
-            if arrays is None:
-                if not cfg.skip_bad:
+        # forked workers start at once (spawned ones re-import torch: about 8 s each, measured); they run numpy and
+        # PIL only (episode_arrays), never torch, so forking this process is safe
+        with ordered_results(_convert, jobs, cfg.workers, "fork") as results:
+            for n, arrays, record in results:  # in job order: the storage is the same for any number of workers
+                ref = todo[n]
+                if arrays is None:
+                    if not cfg.skip_bad:
+                        report()
+                        raise DatasetError(f"{record['reason']}\n(episode {ref.name}; rerun with skip_bad=true to "
+                                           f"import the other episodes and list this one in {out / IMPORT_JSON})")
+                    skipped.append(record)
+                else:
+                    rows = to_tensordict(arrays)
+                    writer.add_demo(rows, ref.task, index[ref], -1, record["variation"], record["instruction"], [],
+                                    source=SOURCE)
+                    records.append(record | {"index": index[ref]})
+                    imported += 1
+                    rows_added += int(rows.batch_size[0])
                     report()
-                    raise DatasetError(f"{record['reason']}\n(episode {ref.name}; rerun with skip_bad=true to "
-                                       f"import the other episodes and list this one in {out / IMPORT_JSON})")
-                skipped.append(record)
-            else:
-                rows = to_tensordict(arrays)
-                writer.add_demo(rows, ref.task, index[ref], -1, record["variation"], record["instruction"], [],
-                                source=SOURCE)
-                records.append(record | {"index": index[ref]})
-                imported += 1
-                rows_added += int(rows.batch_size[0])
-                report()
-            bar.update(1)
+                bar.update(1)
     finally:
         bar.close()
         writer.close()
-        if pool is not None:
-            pool.shutdown(cancel_futures=True)
     seconds = time.perf_counter() - t0
     return report({"imported": imported, "rows_added": rows_added, "seconds": round(seconds, 2),
                    "episodes_per_second": round(imported / max(seconds, 1e-9), 3), "workers": cfg.workers})
