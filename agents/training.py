@@ -33,6 +33,7 @@ from nsactor.envs.data import (
     read_metadata,
 )
 from nsactor.envs.data.plan import PlanTolerance
+from nsactor.envs.data.rlbench_import import SOURCE as RLBENCH_SOURCE
 from nsactor.envs.geometry import quat_to_euler_xyz_deg
 from nsactor.envs.keys import INSTRUCTION_ID
 from nsactor.modules.condenser import birds_eye_view
@@ -104,20 +105,26 @@ def collection_config(data_cfg: DictConfig, tasks: list[str], demos_per_task: in
         engine=str(data_cfg.get("engine", "local")), ray_address=ray_address)
 
 
-def imported_dataset(data_cfg: DictConfig) -> Path | None:
-    """``data.dir`` when it holds a dataset imported from RLBench files (``recipes/import_rlbench.py``), else None."""
+def _imported_metadata(data_cfg: DictConfig):
+    """The metadata of ``data.dir`` when it holds a dataset imported from RLBench files, else None."""
     root = Path(data_cfg.dir) if data_cfg.get("dir") else None
     if root is None or not (root / "metadata.json").exists():
         return None
-    return root if read_metadata(root).collection.get("source") == "rlbench" else None
+    meta = read_metadata(root)
+    return meta if meta.collection.get("source") == RLBENCH_SOURCE else None
 
 
-def dataset_tasks(tasks_cfg, data_cfg: DictConfig) -> list[str]:
-    """The run's tasks: our registry's (``resolve_tasks``), or for an imported dataset its tasks (``train`` /
-    ``all``: every task it holds; a list: checked against it)."""
-    root = imported_dataset(data_cfg)
-    if root is None:
+def imported_dataset(data_cfg: DictConfig) -> Path | None:
+    """``data.dir`` when it holds a dataset imported from RLBench files (``recipes/import_rlbench.py``), else None."""
+    return Path(data_cfg.dir) if _imported_metadata(data_cfg) is not None else None
+
+
+def dataset_tasks(tasks_cfg, imported: Path | None) -> list[str]:
+    """The run's tasks: our registry's (``resolve_tasks``), or for an imported dataset (``imported_dataset``) its
+    tasks (``train`` / ``all``: every task it holds; a list: checked against it)."""
+    if imported is None:
         return resolve_tasks(tasks_cfg)
+    root = imported
     have = sorted({e.task for e in read_metadata(root).episodes})
     if isinstance(tasks_cfg, str) and tasks_cfg in ("train", "all"):
         return have
@@ -134,8 +141,8 @@ def make_dataset(data_cfg: DictConfig, tasks: list[str], demos_per_task: int, se
     it is (nothing can be collected for it): it must hold ``demos_per_task`` episodes of every task."""
     settings = settings or {k: data_cfg[k] for k in ("nerf_views", "augment_every")}
     root = dataset_dir(data_cfg, tasks, demos_per_task, seed, settings)
-    if imported_dataset(data_cfg) is not None:
-        meta = read_metadata(root)
+    meta = _imported_metadata(data_cfg)
+    if meta is not None:
         have = meta.to_json()["demos_per_task"]
         short = {t: have.get(t, 0) for t in tasks if have.get(t, 0) < demos_per_task}
         if short:

@@ -103,8 +103,8 @@ def main(cfg: DictConfig) -> None:
     out = Path(cfg.out)
     (out / "checkpoints").mkdir(parents=True, exist_ok=True)
     last = out / "checkpoints" / "last.pt"
-    tasks = dataset_tasks(cfg.tasks, cfg.data)  # an imported RLBench dataset brings its own tasks
     imported = imported_dataset(cfg.data)
+    tasks = dataset_tasks(cfg.tasks, imported)  # an imported RLBench dataset brings its own tasks
     timings = {}
 
     model_cfg = model_config(cfg.model, cfg.data.cameras)

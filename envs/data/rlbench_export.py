@@ -33,7 +33,7 @@ from tqdm import tqdm
 from .. import keys as K
 from ..env import _CAMERA_MJCF_NAME
 from ..experts import ExpertPolicy
-from ..geometry import quat_to_matrix
+from ..geometry import quat_to_matrix, wxyz_to_xyzw
 from ..keys import IS_KEYFRAME
 from ..multitask import MultiTaskEnv
 from ..sim.arena import Z_FAR, Z_NEAR
@@ -77,7 +77,11 @@ class ExportConfig:
             raise ValueError(f"workers={self.workers!r}: expected >= 1")
 
 
-_ENV: dict = {}  # per worker process: the env of the last job's settings
+_ENV: dict = {}  # per worker process: the env and renderer of the last job's settings
+
+
+def _episode_folder(out, task: str, number: int) -> Path:
+    return Path(out) / task / ALL_VARIATIONS / EPISODES_FOLDER / f"episode{number}"
 
 
 def _camera_ids(model, cameras) -> list[int]:
@@ -92,22 +96,20 @@ def _camera_ids(model, cameras) -> list[int]:
 
 def export_episode(job: dict) -> dict:
     """Re-simulate one stored demo, render its dense frames and write its episode folder; returns its record."""
-    key = (job["task"], job["image_size"], job["max_keyframes"], job["spec_cameras"])
+    spec = job["spec"]
+    key = (job["task"], spec.image_size, job["max_keyframes"], spec.cameras)
     if _ENV.get("key") != key:  # one env at a time per process (jobs come task by task)
-        for r in _ENV.get("renderers", {}).values():
-            r.close()
         if "env" in _ENV:
+            _ENV["renderer"].close()
             _ENV["env"].close()
+        env = MultiTaskEnv([job["task"]], cameras=spec.cameras, image_size=spec.image_size, nerf_views=0,
+                           max_keyframes=job["max_keyframes"])
+        model = env.task_env(job["task"]).sim.model
         _ENV.clear()
-        _ENV.update(key=key, env=MultiTaskEnv([job["task"]], cameras=job["spec_cameras"],
-                                              image_size=job["image_size"], nerf_views=0,
-                                              max_keyframes=job["max_keyframes"]), renderers={})
-    env = _ENV["env"]
+        _ENV.update(key=key, env=env, renderer=MultiCameraRenderer(model, spec.image_size, spec.image_size))
+    env, renderer = _ENV["env"], _ENV["renderer"]
     e = env.task_env(job["task"])
     sim = e.sim
-    if "r" not in _ENV["renderers"]:
-        _ENV["renderers"]["r"] = MultiCameraRenderer(sim.model, job["image_size"], job["image_size"])
-    renderer = _ENV["renderers"]["r"]
     cams = tuple(job["cameras"])
     ids = _camera_ids(sim.model, cams)
     frames: list[dict] = []
@@ -127,7 +129,6 @@ def export_episode(job: dict) -> dict:
         })
 
     e.executor.on_record = capture
-    spec = job["spec"]
     try:
         # the scene is the seed's; the executor's hook sees every recorded frame but frame 0, which the reset records
         # itself (routing it through the hook would add a frame-0 augmentation row to collections), so the reset is
@@ -153,7 +154,7 @@ def export_episode(job: dict) -> dict:
     for f in (K.POSITION, K.QUATERNION, K.GRIPPER_OPEN, K.IGNORE_COLLISIONS):
         if not torch.equal(rows[K.ACTION, f], stored[K.ACTION, f]):
             raise DatasetError(f"{job['src']}: re-simulating {name} gave other {f!r} labels than the stored rows")
-    for c in job["spec_cameras"]:
+    for c in spec.cameras:
         if not torch.equal(rows[K.CAMERAS, c, K.RGB], stored[K.CAMERAS, c, K.RGB]):
             raise DatasetError(f"{job['src']}: re-simulating {name} rendered other {c!r} images than the stored "
                                f"rows (another renderer or simulator version)")
@@ -171,7 +172,7 @@ def export_episode(job: dict) -> dict:
             for kind in ("rgb", "depth", "mask", "point_cloud"):
                 setattr(o, f"{c}_{kind}", None)
         pos, quat_wxyz = tr["tcp_pose"][i, :3].astype(np.float64), tr["tcp_pose"][i, 3:].astype(np.float64)
-        xyzw = np.array([quat_wxyz[1], quat_wxyz[2], quat_wxyz[3], quat_wxyz[0]])
+        xyzw = wxyz_to_xyzw(quat_wxyz)
         mat = np.eye(4)
         mat[:3, :3], mat[:3, 3] = quat_to_matrix(quat_wxyz), pos
         o.joint_velocities = tr["joint_velocities"][i].astype(np.float64)
@@ -191,17 +192,18 @@ def export_episode(job: dict) -> dict:
                          f"{c}_camera_near": float(Z_NEAR), f"{c}_camera_far": float(Z_FAR)})
         if i in commanded:
             kf = plan[commanded.index(i)]
-            q = np.asarray(kf.quaternion, np.float64)
-            misc[ACTION_MISC_KEY] = np.concatenate([np.asarray(kf.position, np.float64), [q[1], q[2], q[3], q[0]],
+            misc[ACTION_MISC_KEY] = np.concatenate([np.asarray(kf.position, np.float64),
+                                                    wxyz_to_xyzw(kf.quaternion),
                                                     [float(kf.gripper_open), float(kf.ignore_collisions)]])
         o.misc = misc
         observations.append(o)
     images = {c: ([f["shots"][j][0] for f in frames], [f["shots"][j][1] for f in frames]) for j, c in enumerate(cams)}
-    folder = Path(job["out"]) / job["task"] / ALL_VARIATIONS / EPISODES_FOLDER / f"episode{job['number']}"
+    folder = _episode_folder(job["out"], job["task"], job["number"])
     descriptions = e.task.instructions(variation)
     write_episode(folder, Demo(observations, random_seed=None, variation_number=variation), descriptions,
                   variation, images)
-    return {"task": job["task"], "episode": f"episode{job['number']}", "index": job["index"], "seed": job["seed"],
+    return {"task": job["task"], "episode": folder.name, "number": job["number"], "index": job["index"],
+            "seed": job["seed"],
             "variation": variation, "instruction": descriptions[0], "frames": T, "keyframes": commanded}
 
 
@@ -230,12 +232,11 @@ def export_rlbench(cfg: ExportConfig) -> dict:
             rows = data[ep.start: ep.start + ep.rows]
             rows = rows[rows[IS_KEYFRAME].reshape(-1)].clone()
             jobs.append({"task": task, "index": ep.index, "seed": ep.seed, "variation": ep.variation, "number": n,
-                         "rows": rows.select(K.ACTION, K.CAMERAS), "spec": spec, "image_size": spec.image_size,
-                         "spec_cameras": tuple(spec.cameras), "cameras": cfg.cameras, "max_keyframes": max_keyframes,
+                         "rows": rows.select(K.ACTION, K.CAMERAS), "spec": spec, "cameras": cfg.cameras,
+                         "max_keyframes": max_keyframes,
                          "src": str(src), "out": str(cfg.out)})
     out = Path(cfg.out)
-    todo = [j for j in jobs if not (out / j["task"] / ALL_VARIATIONS / EPISODES_FOLDER /
-                                    f"episode{j['number']}").is_dir()]
+    todo = [j for j in jobs if not _episode_folder(out, j["task"], j["number"]).is_dir()]
     records = []
     bar = tqdm(total=len(todo), desc="export", disable=not cfg.progress)
     try:  # spawned workers: each builds its own GL context
@@ -251,8 +252,8 @@ def export_rlbench(cfg: ExportConfig) -> dict:
         previous = {(r["task"], r["episode"]): r for r in json.loads((out / EXPORT_JSON).read_text())["episodes"]}
     previous.update({(r["task"], r["episode"]): r for r in records})
     res = {"src": str(src.resolve()), "cameras": list(cfg.cameras), "image_size": spec.image_size,
-           "episodes": [previous[k] for k in sorted(previous, key=lambda k: (tasks.index(k[0]) if k[0] in tasks
-                                                                             else len(tasks), int(k[1][7:])))],
+           "episodes": sorted(previous.values(), key=lambda r: (tasks.index(r["task"]) if r["task"] in tasks
+                                                                else len(tasks), r["number"])),
            "skipped": [{"task": e.task, "index": e.index, "reason": f"source {e.source!r}: policy rollouts are not "
                         f"re-simulated"} for e in other],
            "exported": len(records), "seconds": round(seconds, 2),

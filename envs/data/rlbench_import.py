@@ -38,7 +38,7 @@ from tensordict import TensorDict
 from tqdm import tqdm
 
 from .. import keys as K
-from ..geometry import quat_to_discrete_euler
+from ..geometry import normalize_quaternion, quat_to_discrete_euler, xyzw_to_wxyz
 from ..keys import EPISODE_ID, INSTRUCTION_ID, IS_KEYFRAME, NERF_VALID, ROT_BINS
 from ..registry import registered_tasks
 from ..sim.robot import FINGER_MAX
@@ -80,12 +80,8 @@ class ImportConfig:
 
 
 def _quat_wxyz(xyzw: np.ndarray) -> np.ndarray:
-    """RLBench's scalar-last quaternion -> ours (wxyz), normalised, sign fixed to w >= 0 (PerAct)."""
-    q = np.asarray(xyzw, np.float64)
-    q = q / np.linalg.norm(q)
-    if q[3] < 0:
-        q = -q
-    return np.array([q[3], q[0], q[1], q[2]])
+    """RLBench's scalar-last quaternion -> ours (wxyz), normalised, sign fixed to w >= 0 (PerAct's sign fix)."""
+    return normalize_quaternion(xyzw_to_wxyz(xyzw))
 
 
 def transitions(ep: RLBenchEpisode, augment_every: int = 0) -> tuple[list[int], list[tuple[int, int, int, bool]]]:
@@ -239,9 +235,10 @@ def import_rlbench(cfg: ImportConfig) -> dict:
     out = Path(cfg.out)
     settings = {"source": SOURCE, "src": str(Path(cfg.src).resolve()), "augment_every": cfg.augment_every,
                 "episode_length": cfg.episode_length, "labels": cfg.labels}
-    previous = {"episodes": [], "skipped": []}
+    previous, known = {"episodes": []}, {}
     if (out / METADATA).exists():
         meta = read_metadata(out)
+        known = meta.collection.get("task_ids", {})
         have = {k: meta.collection.get(k) for k in settings}
         if have != settings:
             raise DatasetError(f"{out / METADATA}: this dataset was imported with {have}; this run asks for "
@@ -252,7 +249,6 @@ def import_rlbench(cfg: ImportConfig) -> dict:
     else:
         image_size = _image_size(refs, cfg.cameras[0], cfg.skip_bad)
     spec = DatasetSpec(cfg.cameras, image_size, nerf_views=0, nerf_image_size=image_size, nerf_semantics=False)
-    known = read_metadata(out).collection.get("task_ids", {}) if (out / METADATA).exists() else {}
     ids = task_ids_for(list(dict.fromkeys(r.task for r in refs)), known)
     writer = DemoWriter(out, spec, capacity=max(1, 6 * len(refs)), collection=settings | {"task_ids": ids})
     index: dict[EpisodeRef, int] = {}
