@@ -26,7 +26,9 @@ def test_check_env_specs_and_random_rollout(task):
     env.close()
 
 
-@pytest.mark.parametrize("task", TASKS)
+# Worker processes for three kinds of task (a free block, an articulated door, the longest plan): each ParallelEnv
+# costs a process start-up, and every task's env is already built and rolled out in-process above.
+@pytest.mark.parametrize("task", ["slide_block_to_color_target", "open_fridge", "put_item_in_drawer"])
 def test_parallel_env_expert_rollout(task):
     env = ParallelEnv(2, functools.partial(make_env, task, nerf_views=0, image_size=64, cameras=("front",)))
     try:
@@ -42,9 +44,8 @@ def test_parallel_env_expert_rollout(task):
         env.close()
 
 
-@pytest.mark.parametrize("task", ["slide_block_to_color_target", "phone_on_base"])
-def test_parallel_env_specs_and_random_rollout(task):
-    env = ParallelEnv(2, functools.partial(make_env, task, nerf_views=0, image_size=64, cameras=("front",)))
+def test_parallel_env_specs_and_random_rollout():
+    env = ParallelEnv(2, functools.partial(make_env, "phone_on_base", nerf_views=0, image_size=64, cameras=("front",)))
     try:
         check_env_specs(env, seed=0)
         rollout = env.rollout(3, break_when_any_done=False)  # random keyframe actions from the action spec

@@ -52,11 +52,17 @@ def one_process(tmp_path_factory):
     return root
 
 
-def test_two_processes_match_one_on_the_first_step(one_process):
+@pytest.fixture(scope="module")
+def two_processes(one_process):
+    """One torchrun step on the same data and frozen tokenizer (the resume test continues a copy of it)."""
     root = one_process
     (root / "two").mkdir()
     shutil.copy(root / "one" / "tokenizer.pt", root / "two" / "tokenizer.pt")  # the same frozen tokenizer
-    proc = _torchrun(root / "two", 1, root / "data")
+    return root, _torchrun(root / "two", 1, root / "data")
+
+
+def test_two_processes_match_one_on_the_first_step(two_processes):
+    root, proc = two_processes
     assert "2 processes, 2 rows each of the global batch 4" in proc.stdout
     one = load_checkpoint(root / "one" / "checkpoints" / "final.pt")
     two = load_checkpoint(root / "two" / "checkpoints" / "final.pt")
@@ -67,13 +73,12 @@ def test_two_processes_match_one_on_the_first_step(one_process):
     assert sorted(p.name for p in (root / "two" / "checkpoints").iterdir()) == ["final.pt", "last.pt"]
 
 
-def test_distributed_checkpoint_resumes_exactly(one_process):
-    root = one_process
-    for name in ("straight", "resumed"):
-        (root / name).mkdir()
-        shutil.copy(root / "one" / "tokenizer.pt", root / name / "tokenizer.pt")
+def test_distributed_checkpoint_resumes_exactly(two_processes):
+    root, _ = two_processes
+    (root / "straight").mkdir()
+    shutil.copy(root / "one" / "tokenizer.pt", root / "straight" / "tokenizer.pt")
     _torchrun(root / "straight", 2, root / "data")
-    _torchrun(root / "resumed", 1, root / "data")
+    shutil.copytree(root / "two", root / "resumed")  # a finished 1-step torchrun run, resumed to step 2
     proc = _torchrun(root / "resumed", 2, root / "data", "resume=true")
     assert "resumed from" in proc.stdout and "at step 1" in proc.stdout
     straight = load_checkpoint(root / "straight" / "checkpoints" / "final.pt")
