@@ -183,6 +183,11 @@ class DaggerConfig:
     seeds_per_task: int = 1000  # training scenes reserved for DAgger per task (indices from DAGGER_FIRST_INDEX)
     tcp_m: float = 0.04  # plan tolerances (nsactor.envs.data.plan.PlanTolerance)
     tcp_deg: float = 20.0
+    # off-plan states of tasks whose expert replans from the current state (Task.replan: slide) are relabelled with
+    # the replanned expert's next keyframe; false: dropped, as for every other task (the default: relabelling did
+    # not help at the probe's budget, docs/experiments.md P13-P16)
+    replan: bool = False
+    replan_limit: int = 0  # at most this many relabelled states per episode, the first ones off the plan (0: no limit)
 
     def __post_init__(self):
         if self.rounds < 0 or self.episodes_per_task < 0:
@@ -193,6 +198,8 @@ class DaggerConfig:
                              f"{self.rounds * self.episodes_per_task} training scenes per task, but only "
                              f"seeds_per_task={self.seeds_per_task} are reserved; no training seeds left for the "
                              f"later rounds (lower rounds or episodes_per_task, or raise seeds_per_task)")
+        if not isinstance(self.replan_limit, int) or self.replan_limit < 0:
+            raise ValueError(f"train.dagger.replan_limit={self.replan_limit!r}: expected an int >= 0 (0: no limit)")
         if not 0.0 <= self.start < 1.0:
             raise ValueError(f"train.dagger.start={self.start!r}: expected a fraction of training in [0, 1)")
         if not 0.0 < self.ratio < 1.0:
@@ -225,13 +232,15 @@ def run_dagger_round(dagger: DaggerConfig, round_index: int, checkpoint: Path, d
                   augment_every=0)
     engine = str(data_cfg.get("engine", "local"))
     factory = functools.partial(load_policy, policy_source(checkpoint, engine))
-    stats = collect_labelled_rollouts(cfg, factory, PlanTolerance(tcp_m=dagger.tcp_m, tcp_deg=dagger.tcp_deg))
+    stats = collect_labelled_rollouts(cfg, factory, PlanTolerance(tcp_m=dagger.tcp_m, tcp_deg=dagger.tcp_deg),
+                                      replan=dagger.replan, replan_limit=dagger.replan_limit)
     # the round as the dataset holds it (a resumed round: the episodes of every attempt)
     meta = read_metadata(out)
     counts = meta.collection.get("rounds", {}).get(str(round_index), {})
     return {"round": round_index, "rows": sum(e.rows for e in meta.episodes if e.round == round_index),
             "episodes": int(counts.get("episodes", 0)), "policy_success": int(counts.get("successes", 0)),
             "on_plan_fraction": round(counts.get("on_plan", 0) / max(counts.get("observed", 0), 1), 4),
+            "replanned_rows": int(counts.get("replanned", 0)),
             "seconds": round(stats.get("seconds", 0.0), 1)}
 
 

@@ -66,6 +66,9 @@ train:                        # -> the training loop
     seeds_per_task: 1000      # training scenes reserved for DAgger per task (rounds x episodes must fit)
     tcp_m: 0.04               # on-plan tolerance of the gripper position (nsactor.envs.data.plan)
     tcp_deg: 20.0             # and orientation
+    replan: false             # true: off-plan states of tasks whose expert replans from the current state (slide)
+                              # are relabelled with its next keyframe; false (and every other task): not stored
+    replan_limit: 0           # at most this many relabelled states per episode, the first off the plan (0: no limit)
 
 eval:                         # -> nsactor.envs.data.evaluation.evaluate_policy
   episodes_per_task: 25

@@ -59,6 +59,8 @@ train:
     seeds_per_task: 1000
     tcp_m: 0.04
     tcp_deg: 20.0
+    replan: false
+    replan_limit: 0
 
 eval:
   train_scenes: true          # closed loop on the training demos' own scenes (seed = data.seed)

@@ -230,16 +230,22 @@ def record_demo(env: MultiTaskEnv, policy, task: str, index: int, seed: int, spe
 
 
 def record_labelled_rollout(env: MultiTaskEnv, policy, task: str, index: int, seed: int, spec: DatasetSpec,
-                            tolerance: PlanTolerance | None = None, max_keyframes: int = 25):
-    """DAgger: the policy acts on one seeded scene, the expert labels every state that is still on its plan.
+                            tolerance: PlanTolerance | None = None, max_keyframes: int = 25, replan: bool = False,
+                            replan_limit: int = 0):
+    """DAgger: the policy acts on one seeded scene, the expert labels the states it reaches.
 
     The plan is executed once clean to get its reference states (``plan.reference_states``); then the policy runs
     from the same scene. The observation at plan progress ``i`` is stored with the plan's keyframe ``k_i`` as its
     label; after each of the policy's keyframes the progress moves to ``i + 1`` when the world now matches
     ``ref[i + 1]``, stays at ``i`` when it still matches ``ref[i]`` or when the policy missed the free keyframe
-    ``k_i`` (``plan.advance``: the label is ``k_i`` again), and the rollout stops at the first state that is off plan
-    (not stored) or when the plan is complete. Returns ``(rows, success, variation, instruction, {"observed": states
-    seen, "on_plan": states stored})``."""
+    ``k_i`` (``plan.advance``: the label is ``k_i`` again). At the first state off the plan: with ``replan`` and a
+    task whose expert plans from the current state (``Task.replan`` is not None there), that state and every later
+    one are labelled with the first keyframe of the expert's plan from that state (*relabelled*; at most
+    ``replan_limit`` states per episode when it is > 0, the rollout then stops); otherwise, or when
+    the replanning expert has no move (the block tipped, say), the state is not stored and the rollout stops. It also
+    stops at success, at the episode's end or when the plan is complete. Returns ``(rows, success, variation,
+    instruction, {"observed": states seen, "on_plan": states stored with the plan's label, "replanned": states stored
+    with a replanned label})``."""
     tolerance = tolerance or PlanTolerance()
     e = env.task_env(task)
     refs = reference_states(e, seed)
@@ -247,12 +253,26 @@ def record_labelled_rollout(env: MultiTaskEnv, policy, task: str, index: int, se
     td = _reset(env, task, seed)
     instruction = str(td.get_non_tensor(K.INSTRUCTION))
     rows: list[TensorDict] = []
-    observed, success, repeats = 0, False, {}
+    observed, success, repeats, on, relabelled = 0, False, {}, 0, 0
     i = 0 if on_plan(world_state(e), refs[0], tolerance) else None
-    while i is not None and i < len(plan) and observed < max_keyframes:
-        observed += 1
-        label = TensorDict(keyframe_action(plan[i]), batch_size=[])
+    while observed < max_keyframes:
+        if i is not None:
+            if i >= len(plan):
+                break
+            kf = plan[i]
+        else:
+            if replan_limit and relabelled >= replan_limit:
+                break
+            later = e.task.replan(e.sim) if replan else None
+            observed += 1
+            if not later:
+                break  # off plan and no replanned move: seen, not stored
+            kf = later[0]
+        if i is not None:
+            observed += 1
+        label = TensorDict(keyframe_action(kf), batch_size=[])
         rows += _rows_for_step(td.exclude(*_STRINGS), label, None, spec)
+        on, relabelled = (on + 1, relabelled) if i is not None else (on, relabelled + 1)
         out = env.step(policy(td))
         nxt = out["next"]
         if bool(nxt[K.SUCCESS]):
@@ -260,14 +280,13 @@ def record_labelled_rollout(env: MultiTaskEnv, policy, task: str, index: int, se
             break
         if bool(nxt[K.DONE]):
             break
-        prev = i
-        i = advance(world_state(e), refs, i, repeats.get(i, 0), tolerance)
-        if i is None:
-            observed += 1  # the off-plan state was seen, not stored
-        elif i == prev:
-            repeats[i] = repeats.get(i, 0) + 1
+        if i is not None:
+            prev = i
+            i = advance(world_state(e), refs, i, repeats.get(i, 0), tolerance)
+            if i is not None and i == prev:
+                repeats[i] = repeats.get(i, 0) + 1
         td = nxt  # the next observation, instruction included (step_mdp drops non-tensor keys)
-    info = {"observed": observed, "on_plan": len(rows)}
+    info = {"observed": observed, "on_plan": on, "replanned": relabelled}
     stored = _stored(rows, spec) if rows else None
     return stored, success, int(td[K.VARIATION]), instruction, info
 
@@ -325,7 +344,7 @@ class CollectionRun:
         self.stats = {"demos": 0, "workers": cfg.workers, "engine": cfg.engine, "demos_per_minute": 0.0,
                       "bytes_per_transition": self.spec.bytes_per_row(), "failed_demos": 0, "rows": 0,
                       "worker_restarts": 0, "source": cfg.source, "round": cfg.round, "successes": 0,
-                      "observed": 0, "on_plan": 0}
+                      "observed": 0, "on_plan": 0, "replanned": 0}
 
     def totals(self) -> dict[str, int]:
         return dict(self.remaining)
@@ -367,14 +386,15 @@ class CollectionRun:
         self.outstanding[t] -= 1
         self.stats["successes"] += bool(success)
         if len(result) > 4:  # labelled rollouts: how many of the states seen were on the plan
-            self.stats["observed"] += result[4]["observed"]
-            self.stats["on_plan"] += result[4]["on_plan"]
+            info = result[4]
+            for k in ("observed", "on_plan", "replanned"):
+                self.stats[k] += info[k]
             # kept with the dataset (written with the next commit), so a resumed round reports all of its episodes
             rounds = self.writer.meta.collection.setdefault("rounds", {})
             r = rounds.setdefault(str(self.cfg.round), {"episodes": 0, "observed": 0, "on_plan": 0, "successes": 0})
-            for k, v in (("episodes", 1), ("observed", result[4]["observed"]), ("on_plan", result[4]["on_plan"]),
-                         ("successes", int(bool(success)))):
-                r[k] += v
+            for k, v in (("episodes", 1), ("observed", info["observed"]), ("on_plan", info["on_plan"]),
+                         ("replanned", info["replanned"]), ("successes", int(bool(success)))):
+                r[k] = r.get(k, 0) + v
         kept = (bool(success) or self.cfg.keep_all) and self.remaining[t] > 0
         self.waiting[job] = result if kept and rows is not None else None
         if kept:
@@ -437,14 +457,18 @@ def collect_demos(cfg: CollectionConfig) -> dict:
 
 
 def collect_labelled_rollouts(cfg: CollectionConfig, policy_factory,
-                              tolerance: PlanTolerance | None = None) -> dict:
+                              tolerance: PlanTolerance | None = None, replan: bool = False,
+                              replan_limit: int = 0) -> dict:
     """DAgger: run the policy of ``policy_factory`` (picklable) on ``cfg.demos_per_task`` scenes per task, from
-    episode index ``cfg.first_index`` on, and append the expert-labelled on-plan rows of each episode to the dataset
-    at ``cfg.out`` (one atomic commit per episode, ``source="dagger"``, ``round=cfg.round``; a killed run resumes).
-    Returns the run stats, with ``on_plan_fraction`` (stored states / states seen)."""
+    episode index ``cfg.first_index`` on, and append the expert-labelled rows of each episode (on-plan ones; with
+    ``replan`` also the relabelled off-plan ones of tasks that can replan, at most ``replan_limit`` per episode when
+    > 0) to the dataset at ``cfg.out`` (one atomic commit per episode, ``source="dagger"``, ``round=cfg.round``; a
+    killed run resumes). Returns the run stats, with ``on_plan_fraction`` (states stored with the plan's label /
+    states seen) and ``replanned`` (rows relabelled)."""
     cfg = replace(cfg, source="dagger", keep_all=True, perturb=PerturbConfig())
     stats = _collect(cfg, policy_factory, functools.partial(record_labelled_rollout, tolerance=tolerance,
-                                                            max_keyframes=cfg.max_keyframes))
+                                                            max_keyframes=cfg.max_keyframes, replan=replan,
+                                                            replan_limit=replan_limit))
     stats["on_plan_fraction"] = stats["on_plan"] / max(stats["observed"], 1)
     return stats
 

@@ -99,6 +99,13 @@ class Task(abc.ABC):
     def expert_keyframes(self, sim: Sim) -> list[Keyframe]:
         """Scripted expert keyframes computed from privileged state right after ``init_episode``."""
 
+    def replan(self, sim: Sim) -> list[Keyframe] | None:
+        """The expert's remaining keyframes from the *current* state (a state-feedback expert), for labelling states
+        off the plan of :meth:`expert_keyframes` (DAgger). ``None``: this task's expert cannot plan from an arbitrary
+        state (the default; its plan is computed from the initial scene only) or the state is unrecoverable; ``[]``:
+        nothing is left to do."""
+        return None
+
     # --- helpers for subclasses ------------------------------------------------------------------
     def _check_variation(self, variation: int) -> None:
         if not 0 <= int(variation) < self.num_variations:
@@ -110,6 +117,11 @@ class Task(abc.ABC):
         if quat_rel is None:
             quat_rel = euler_xyz_deg_to_quat(rpy_deg) if rpy_deg is not None else np.array([1.0, 0, 0, 0])
         return sim.compose(bpos, bquat, pos_rel, quat_rel)
+
+    def to_base(self, sim: Sim, pos_world) -> np.ndarray:
+        """A world position in the task-base frame (the inverse of :meth:`to_world` for positions)."""
+        bpos, bquat = sim.body_pose(self.BASE)
+        return (np.asarray(pos_world, dtype=np.float64) - bpos) @ quat_to_matrix(bquat)
 
     def keyframe(self, sim: Sim, pos_rel, rpy_deg, gripper_open: int = 1, ignore_collisions: int = 0,
                  symmetric: bool = True) -> Keyframe:

@@ -15,7 +15,8 @@ def test_batch_1_conv3d_equals_the_native_one_with_gradients(kernel, stride):
     y = m(x)
     ref = F.conv3d(x, m.weight, m.bias, stride=stride, padding=kernel // 2)
     assert y.shape == ref.shape and torch.allclose(y, ref, atol=1e-5, rtol=1e-5)
-    g, g_ref = torch.autograd.grad(y.square().sum(), (x, m.weight)), torch.autograd.grad(ref.square().sum(), (x, m.weight))
+    g = torch.autograd.grad(y.square().sum(), (x, m.weight))
+    g_ref = torch.autograd.grad(ref.square().sum(), (x, m.weight))
     for a, b in zip(g, g_ref, strict=True):
         assert torch.allclose(a, b, atol=1e-4, rtol=1e-4)
     xcl = x.detach().contiguous(memory_format=torch.channels_last_3d)  # what the UNet runs in

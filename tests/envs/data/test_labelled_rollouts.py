@@ -76,7 +76,7 @@ def test_rollout_rows_are_labelled_with_the_plan_keyframe_of_their_progress(env)
     seed = episode_seeds(3, task, 1)[0]
     rows, success, _, _, info = record_labelled_rollout(env, OffsetExpert(), task, 0, seed, SPEC)
     plan = _plan(env, task, seed)
-    assert success and info == {"observed": len(plan), "on_plan": len(plan)}
+    assert success and info == {"observed": len(plan), "on_plan": len(plan), "replanned": 0}
     torch.testing.assert_close(rows[K.ACTION, K.POSITION], torch.tensor(np.array([kf.position for kf in plan]),
                                                                           dtype=torch.float32))
     assert rows[K.ACTION, K.GRIPPER_OPEN].reshape(-1).tolist() == [kf.gripper_open for kf in plan]
@@ -121,9 +121,61 @@ def test_off_plan_states_are_not_stored(env):
     seed = episode_seeds(3, task, 1)[0]
     rows, success, _, _, info = record_labelled_rollout(env, FixedPose(), task, 0, seed, SPEC)
     # the initial state is on the plan; the fixed pose is far from every plan pose: off plan, not stored
-    assert not success and len(rows) == 1 and info == {"observed": 2, "on_plan": 1}
+    assert not success and len(rows) == 1 and info == {"observed": 2, "on_plan": 1, "replanned": 0}
     assert torch.allclose(rows[K.ACTION, K.POSITION][0], torch.tensor(_plan(env, task, seed)[0].position,
                                                                         dtype=torch.float32))
+
+
+class ShortPushThenReplanned(ExpertPolicy):
+    """slide: the plan's approach, its first push stopped halfway (the block is then off the plan), then the
+    replanning expert's next keyframe at every state; records the positions it commanded."""
+
+    def __init__(self, env, plan):
+        super().__init__()
+        self.e, self.plan, self.commanded = env.task_env("slide_block_to_color_target"), plan, []
+
+    def forward(self, td):
+        k = int(td[K.KEYFRAME_INDEX])
+        if k < 2:
+            kf = self.plan[k]
+            pos = kf.position if k == 0 else (self.plan[0].position + kf.position) / 2
+        else:
+            kf = self.e.task.replan(self.e.sim)[0]
+            pos = kf.position
+        self.commanded.append(np.asarray(pos, dtype=np.float32))
+        td.set((K.ACTION, K.POSITION), torch.as_tensor(pos, dtype=torch.float32))
+        td.set((K.ACTION, K.QUATERNION), torch.as_tensor(kf.quaternion, dtype=torch.float32))
+        td.set((K.ACTION, K.GRIPPER_OPEN), torch.tensor([int(kf.gripper_open)]))
+        td.set((K.ACTION, K.IGNORE_COLLISIONS), torch.tensor([int(kf.ignore_collisions)]))
+        return td
+
+
+@pytest.mark.parametrize("replan", [True, False])
+def test_off_plan_states_of_a_replanning_expert_are_relabelled(env, replan):
+    task = "slide_block_to_color_target"
+    seed = episode_seeds(0, task, 1)[0]
+    plan = _plan(env, task, seed)
+    policy = ShortPushThenReplanned(env, plan)
+    rows, success, _, _, info = record_labelled_rollout(env, policy, task, 0, seed, SPEC, replan=replan)
+    labels = rows[K.ACTION, K.POSITION]
+    # the initial state and the state after the approach are on the plan: the plan's keyframes
+    torch.testing.assert_close(labels[:2], torch.tensor(np.array([kf.position for kf in plan[:2]]),
+                                                         dtype=torch.float32))
+    if replan:
+        assert success  # the replanned keyframes finish the push from where the short push left the block
+        # every later state (the block halfway, off the plan) carries the replanning expert's keyframe, the one the
+        # policy then executed
+        n = len(policy.commanded)
+        assert info == {"observed": n, "on_plan": 2, "replanned": n - 2} and n > 2 and len(rows) == n
+        torch.testing.assert_close(labels[2:], torch.tensor(np.array(policy.commanded[2:])))
+        # replan_limit: only the first relabelled state off the plan, then the rollout stops
+        rows, _, _, _, info = record_labelled_rollout(env, ShortPushThenReplanned(env, plan), task, 0, seed, SPEC,
+                                                      replan=True, replan_limit=1)
+        assert len(rows) == 3 and info == {"observed": 3, "on_plan": 2, "replanned": 1}
+        torch.testing.assert_close(rows[K.ACTION, K.POSITION], labels[:3])
+    else:
+        # the rollout stops at the first off-plan state (seen, not stored)
+        assert not success and len(rows) == 2 and info == {"observed": 3, "on_plan": 2, "replanned": 0}
 
 
 _APPEND = """
@@ -183,3 +235,5 @@ def test_bad_settings_are_refused_with_the_value_named(tmp_path):
         DaggerConfig(rounds=3, episodes_per_task=400, seeds_per_task=1000)
     with pytest.raises(ValueError, match="ratio"):
         DaggerConfig(rounds=1, episodes_per_task=1, ratio=1.0)
+    with pytest.raises(ValueError, match="replan_limit=-1"):
+        DaggerConfig(rounds=1, episodes_per_task=1, replan_limit=-1)
