@@ -480,7 +480,7 @@ class NSactorNet(nn.Module):
         fields = [field_]
         scene_box = torch.cat([self._lo, self._hi]).expand(B, 6)
         box, q_last, d_last = scene_box, q_trans, cfg.grid_size
-        q_fine = None
+        q_fine = extra = None
         if cfg.fine.grid_size:
             box = self.fine_box(q_trans.detach(), target_position)
             fine_voxels = self.fine_voxelizer(points, colors, boxes_B6=box)
@@ -490,11 +490,11 @@ class NSactorNet(nn.Module):
                 p = torch.softmax(q_trans.detach().reshape(B, -1), dim=-1)
                 heat = (p / p.amax(-1, keepdim=True)).view_as(q_trans).unsqueeze(1)
                 coarse = torch.cat([field_, heat], dim=1)
-                fine_voxels = torch.cat([fine_voxels, self.coarse_at_fine(coarse, box)], dim=1)
+                extra = self.coarse_at_fine(coarse, box)  # after the voxels' channels: only these need gradients
             cond_fine = cond
             if cond is not None and cfg.fine.context:
                 cond_fine = cond + self.fine_context(field_.amax(dim=(2, 3, 4)))
-            v_fine = self.fine_encoder(fine_voxels, cond_fine)
+            v_fine = self.fine_encoder(fine_voxels, cond_fine, extra)
             q_fine = self.heads.translation(1, v_fine)
             fields.append(v_fine)
             q_last, d_last = q_fine, cfg.fine.grid_size

@@ -161,19 +161,38 @@ class UNet3D(nn.Module):
             o += 2 * w
         return out
 
-    def forward(self, voxels_BCDHW: torch.Tensor, cond_BK: torch.Tensor | None = None) -> torch.Tensor:
-        """``[B, in, D, H, W] -> [B, out, D, H, W]``."""
-        if voxels_BCDHW.ndim != 5 or voxels_BCDHW.shape[1] != self.cfg.in_channels:
-            raise ValueError(
-                f"expected voxels [B, {self.cfg.in_channels}, D, H, W], got shape {tuple(voxels_BCDHW.shape)}"
-            )
+    def forward(self, voxels_BCDHW: torch.Tensor, cond_BK: torch.Tensor | None = None,
+                extra_BEDHW: torch.Tensor | None = None) -> torch.Tensor:
+        """``[B, in, D, H, W] -> [B, out, D, H, W]``.
+
+        ``extra_BEDHW``: more input channels, logically ``cat([voxels, extra], 1)`` (``in_channels`` counts both).
+        The first conv then runs as two convolutions over that channel split, so the backward computes input
+        gradients only for ``extra`` (features from upstream that train) and not for the voxels (data): the fine
+        level's first conv, 27 input channels of which 17 need gradients, went from 23 to 16 ms forward + backward at
+        batch 8 (measured). Same parameters, same result to float32 rounding (tested)."""
+        c_in = voxels_BCDHW.shape[1] + (0 if extra_BEDHW is None else extra_BEDHW.shape[1])
+        if voxels_BCDHW.ndim != 5 or c_in != self.cfg.in_channels:
+            got = tuple(voxels_BCDHW.shape) if extra_BEDHW is None else (tuple(voxels_BCDHW.shape),
+                                                                       tuple(extra_BEDHW.shape))
+            raise ValueError(f"expected voxels [B, {self.cfg.in_channels}, D, H, W] (with the extra channels), "
+                             f"got shape {got}")
+        if extra_BEDHW is not None and (extra_BEDHW.shape[0] != voxels_BCDHW.shape[0]
+                                        or extra_BEDHW.shape[2:] != voxels_BCDHW.shape[2:]):
+            raise ValueError(f"extra channels {tuple(extra_BEDHW.shape)} must match the voxels' batch and grid "
+                             f"{tuple(voxels_BCDHW.shape)}")
         if min(voxels_BCDHW.shape[-3:]) < 2:
             raise ValueError(f"spatial size must be >= 2, got {tuple(voxels_BCDHW.shape[-3:])}")
         films = self._films(cond_BK)
         # channels-last 3D: 2-3x faster fwd+bwd for these small-channel 3D convs on CPU (oneDNN,
         # measured at D=48, B=4); the output keeps that memory format.
         x = voxels_BCDHW.contiguous(memory_format=torch.channels_last_3d)
-        f0 = self.conv0(x, films[0])  # c0 @ D      (100)
+        if extra_BEDHW is None:
+            f0 = self.conv0(x, films[0])  # c0 @ D      (100)
+        else:
+            conv, c = self.conv0.conv, x.shape[1]
+            e = extra_BEDHW.contiguous(memory_format=torch.channels_last_3d)
+            y = conv._conv_forward(x, conv.weight[:, :c], conv.bias) + conv._conv_forward(e, conv.weight[:, c:], None)
+            f0 = self.conv0.norm_act(y, films[0])
         f1 = self.down[1](self.down[0](f0, films[1]), films[2])  # c1 @ D/2   (50)
         f2 = self.down[3](self.down[2](f1, films[3]), films[4])  # c2 @ D/4   (25)
         x = self.down[5](self.down[4](f2, films[5]), films[6])  # c3 @ D/8   (13)

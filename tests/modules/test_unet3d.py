@@ -52,3 +52,26 @@ def test_bad_config_and_input():
         UNet3DConfig(channels=(8, 16, 32))
     with pytest.raises(ValueError, match=r"\[B, 10"):
         UNet3D(UNet3DConfig())(torch.zeros(1, 3, 8, 8, 8))
+
+
+@pytest.mark.parametrize("batch", [1, 3])
+def test_extra_channels_equal_the_concatenated_input_with_gradients(batch):
+    torch.manual_seed(0)
+    net = UNet3D(UNet3DConfig(in_channels=10 + 5, channels=(8, 16, 16, 16), out_channels=6, cond_dim=4))
+    for p in net.parameters():  # non-zero FiLM, so the condition matters
+        torch.nn.init.normal_(p, std=0.2)
+    voxels = torch.randn(batch, 10, 8, 8, 8)
+    extra = torch.randn(batch, 5, 8, 8, 8, requires_grad=True)
+    cond = torch.randn(batch, 4)
+    y = net(voxels, cond, extra)
+    extra_ref = extra.detach().clone().requires_grad_(True)
+    ref = net(torch.cat([voxels, extra_ref], 1), cond)
+    torch.testing.assert_close(y, ref, atol=1e-5, rtol=1e-5)
+    g = torch.autograd.grad(y.square().sum(), [extra, *net.parameters()])
+    g_ref = torch.autograd.grad(ref.square().sum(), [extra_ref, *net.parameters()])
+    for a, b in zip(g, g_ref, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
+    with pytest.raises(ValueError, match="extra channels"):
+        net(voxels, cond, torch.randn(batch, 5, 4, 4, 4))
+    with pytest.raises(ValueError, match="expected voxels"):
+        net(voxels, cond, torch.randn(batch, 6, 8, 8, 8))
