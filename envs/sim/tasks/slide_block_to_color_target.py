@@ -44,9 +44,10 @@ BLOCK_FRICTION = (0.4, 0.005, 0.0001)
 
 # Replanning from the current state (``replan``: DAgger labels for states off the fixed path). Measured on the expert's
 # own pushes (40 of them, 8 seeds): while pushing, the block's centre is 3.9 cm ahead of the TCP along the push axis.
-# RLBench's paths start a push 9.7 (x) / 7.7 (y) cm behind the block's centre and end it 4.7 (x) / 0.5 (y) cm short of
-# the target's centre (x pushes leave the block at the target, y pushes 3.5 cm past it); the replanned pushes use
-# the same offsets, so from the initial scene they are the paths above to within 3 mm.
+# RLBench's paths start a push 5.3-9.7 (x) / 7.7 (y) cm behind the block's centre and end it 4.7 (x) / 0.5 (y) cm short
+# of the target's centre (x pushes leave the block at the target, y pushes 3.5 cm past it). The replanned pushes start
+# 7.7 cm behind on both axes and end where the fixed paths end: from the initial scene the same pushes, their ends
+# within 3 mm and their starts within 2.4 cm of the paths above (the detour may route differently).
 CONTACT = 0.039
 PUSH_START = (0.077, 0.077)
 PUSH_END = (0.047, 0.005)
@@ -76,8 +77,8 @@ def _descent_clear(a: np.ndarray, b: np.ndarray, block: np.ndarray, half: float)
 def detour(start: np.ndarray, goal: np.ndarray, block: np.ndarray) -> list[np.ndarray] | None:
     """The shortest xy route from ``start`` to ``goal`` through waypoints on a circle of radius ``DETOUR`` around the
     block whose every segment keeps ``CLEARANCE`` from it (a first segment may also start closer and move away).
-    Returns the waypoints between start and goal
-    (none when the straight move is clear) or None when no route exists."""
+    Returns the waypoints between start and goal (none when the straight move is clear) or None when no route
+    exists."""
     ring = [block + DETOUR * np.array([np.cos(k * np.pi / 4), np.sin(k * np.pi / 4)]) for k in range(8)]
     nodes = [start, *ring, goal]
     n = len(nodes)
