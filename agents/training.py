@@ -124,14 +124,13 @@ def dataset_tasks(tasks_cfg, imported: Path | None) -> list[str]:
     tasks (``train`` / ``all``: every task it holds; a list: checked against it)."""
     if imported is None:
         return resolve_tasks(tasks_cfg)
-    root = imported
-    have = sorted({e.task for e in read_metadata(root).episodes})
+    have = sorted({e.task for e in read_metadata(imported).episodes})
     if isinstance(tasks_cfg, str) and tasks_cfg in ("train", "all"):
         return have
     wanted = [tasks_cfg] if isinstance(tasks_cfg, str) else [str(t) for t in tasks_cfg]
     unknown = sorted(set(wanted) - set(have))
     if unknown:
-        raise ValueError(f"tasks {unknown} are not in the imported dataset {root} (it holds {have})")
+        raise ValueError(f"tasks {unknown} are not in the imported dataset {imported} (it holds {have})")
     return wanted
 
 

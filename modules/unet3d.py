@@ -95,8 +95,13 @@ class _ConvNormAct(nn.Module):
         self.conv = Conv3d(c_in, c_out, 3, stride=stride, padding=1, bias=cfg.norm == "none")
         self.norm_act = _NormAct(cfg, c_out)
 
-    def forward(self, x: torch.Tensor, film=None) -> torch.Tensor:
-        return self.norm_act(self.conv(x), film)
+    def forward(self, x: torch.Tensor, film=None, extra: torch.Tensor | None = None) -> torch.Tensor:
+        """``extra``: more input channels after ``x``'s; the conv then runs over the split (see ``UNet3D.forward``)."""
+        if extra is None:
+            return self.norm_act(self.conv(x), film)
+        c, w = x.shape[1], self.conv.weight
+        y = self.conv._conv_forward(x, w[:, :c], self.conv.bias) + self.conv._conv_forward(extra, w[:, c:], None)
+        return self.norm_act(y, film)
 
 
 class _UpNormAct(nn.Module):
@@ -186,13 +191,8 @@ class UNet3D(nn.Module):
         # channels-last 3D: 2-3x faster fwd+bwd for these small-channel 3D convs on CPU (oneDNN,
         # measured at D=48, B=4); the output keeps that memory format.
         x = voxels_BCDHW.contiguous(memory_format=torch.channels_last_3d)
-        if extra_BEDHW is None:
-            f0 = self.conv0(x, films[0])  # c0 @ D      (100)
-        else:
-            conv, c = self.conv0.conv, x.shape[1]
-            e = extra_BEDHW.contiguous(memory_format=torch.channels_last_3d)
-            y = conv._conv_forward(x, conv.weight[:, :c], conv.bias) + conv._conv_forward(e, conv.weight[:, c:], None)
-            f0 = self.conv0.norm_act(y, films[0])
+        extra = None if extra_BEDHW is None else extra_BEDHW.contiguous(memory_format=torch.channels_last_3d)
+        f0 = self.conv0(x, films[0], extra)  # c0 @ D      (100)
         f1 = self.down[1](self.down[0](f0, films[1]), films[2])  # c1 @ D/2   (50)
         f2 = self.down[3](self.down[2](f1, films[3]), films[4])  # c2 @ D/4   (25)
         x = self.down[5](self.down[4](f2, films[5]), films[6])  # c3 @ D/8   (13)

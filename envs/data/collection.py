@@ -264,15 +264,16 @@ def record_labelled_rollout(env: MultiTaskEnv, policy, task: str, index: int, se
             if replan_limit and relabelled >= replan_limit:
                 break
             later = e.task.replan(e.sim) if replan else None
-            observed += 1
-            if not later:
-                break  # off plan and no replanned move: seen, not stored
-            kf = later[0]
-        if i is not None:
-            observed += 1
+            kf = later[0] if later else None
+        observed += 1
+        if kf is None:
+            break  # off plan and no replanned move: seen, not stored
         label = TensorDict(keyframe_action(kf), batch_size=[])
         rows += _rows_for_step(td.exclude(*_STRINGS), label, None, spec)
-        on, relabelled = (on + 1, relabelled) if i is not None else (on, relabelled + 1)
+        if i is None:
+            relabelled += 1
+        else:
+            on += 1
         out = env.step(policy(td))
         nxt = out["next"]
         if bool(nxt[K.SUCCESS]):
@@ -283,7 +284,7 @@ def record_labelled_rollout(env: MultiTaskEnv, policy, task: str, index: int, se
         if i is not None:
             prev = i
             i = advance(world_state(e), refs, i, repeats.get(i, 0), tolerance)
-            if i is not None and i == prev:
+            if i == prev:
                 repeats[i] = repeats.get(i, 0) + 1
         td = nxt  # the next observation, instruction included (step_mdp drops non-tensor keys)
     info = {"observed": observed, "on_plan": on, "replanned": relabelled}
@@ -391,7 +392,7 @@ class CollectionRun:
                 self.stats[k] += info[k]
             # kept with the dataset (written with the next commit), so a resumed round reports all of its episodes
             rounds = self.writer.meta.collection.setdefault("rounds", {})
-            r = rounds.setdefault(str(self.cfg.round), {"episodes": 0, "observed": 0, "on_plan": 0, "successes": 0})
+            r = rounds.setdefault(str(self.cfg.round), {})  # counters; a round from before "replanned" lacks it
             for k, v in (("episodes", 1), ("observed", info["observed"]), ("on_plan", info["on_plan"]),
                          ("replanned", info["replanned"]), ("successes", int(bool(success)))):
                 r[k] = r.get(k, 0) + v

@@ -148,11 +148,28 @@ class SlideBlockToColorTarget(Task):
         return self.grasp_quat_topdown(base_yaw + (0.0 if axis == 0 else np.pi / 2))
 
     def expert_keyframes(self, sim) -> list[Keyframe]:
-        keyframes = []
-        for k, (x, y, axis) in enumerate(PATHS[self.variation]):
-            pos, _ = self.to_world(sim, (x, y, self._push_z()))
-            keyframes.append(Keyframe(pos, self._push_quat(sim, axis), gripper_open=0, ignore_collisions=int(k > 0)))
-        return keyframes
+        return [self._push_keyframe(sim, (x, y), self._push_quat(sim, axis), self._push_z(), int(k > 0))
+                for k, (x, y, axis) in enumerate(PATHS[self.variation])]
+
+    def _push_keyframe(self, sim, xy, quat, height: float, ignore: int = 1) -> Keyframe:
+        pos, _ = self.to_world(sim, (xy[0], xy[1], height))
+        return Keyframe(pos, quat, gripper_open=0, ignore_collisions=ignore)
+
+    def _approach(self, tcp, tcp_quat, start, quat, block_xy, high: bool, z: float) -> list[tuple] | None:
+        """The moves ``(xy, quat, height, ignore_collisions)`` that bring the TCP to the push start ``start`` without
+        sweeping the block (None: no clear route). Moves are straight and kept clear of the block, except a descent
+        from above that passes clear of it: the planner's, as the fixed path's first keyframe."""
+        half = BLOCK_HALF * self.block_scale
+        if high and _descent_clear(tcp, np.array([start[0], start[1], z]), block_xy, half):
+            return [(start, quat, z, 0)]
+        if high or np.linalg.norm(tcp[:2] - block_xy) < CONTACT - 0.007:
+            # Above the block, or the fingers beside it, closer than a push's contact (a move at push height dragged
+            # it in 2 of 30 noisy episodes): lift clear of its top, move above the push start, come down.
+            lift = max(tcp[2], 2 * half + LIFT_CLEARANCE)
+            moves = [] if high else [(tcp[:2], tcp_quat, lift, 1)]
+            return moves + [(start, quat, lift, 1), (start, quat, z, 1)]
+        route = detour(tcp[:2], start, block_xy)
+        return None if route is None else [(w, quat, z, 1) for w in [*route, start]]
 
     def replan(self, sim) -> list[Keyframe] | None:
         """Pushes from the block's current pose: along base x, then y, each axis whose block-to-target distance exceeds
@@ -178,14 +195,7 @@ class SlideBlockToColorTarget(Task):
         if np.linalg.norm(tcp[:2] - bxy) < CONTACT - 0.007 and sim.grasping("block/"):
             return None  # wedged between the fingers (both pads also touch it in a clean push, from 3.9 cm)
 
-        # Moves are straight (``ignore_collisions``) and kept clear of the block by the route, except a first descent
-        # from above that passes clear of it: the planner's, as the fixed path's first keyframe.
-        high = tcp[2] > z + HIGH
-
-        def add(xy, quat, height=z, ignore=1):
-            pos, _ = self.to_world(sim, (xy[0], xy[1], height))
-            keyframes.append(Keyframe(pos, quat, gripper_open=0, ignore_collisions=ignore))
-
+        high = tcp[2] > z + HIGH  # coming down from above (the start pose), not yet at push height
         for a in todo:
             s, lat = np.sign(target[a] - bxy[a]), 1 - a
             quat = self._push_quat(sim, a)
@@ -196,25 +206,12 @@ class SlideBlockToColorTarget(Task):
             aligned = (abs(tcp[lat] - bxy[lat]) < 0.012 and CONTACT - 0.012 < ahead < PUSH_START[a] + 0.02
                        and abs(tcp[2] - z) < 0.01 and min(quat_angle_deg(tcp_quat, quat),
                                                           180.0 - quat_angle_deg(tcp_quat, quat)) < 15.0)
-            if aligned:
-                pass
-            elif high and _descent_clear(tcp, np.array([start[0], start[1], z]), bxy, half):
-                add(start, quat, ignore=0)  # the planner's descent, as the fixed path's first keyframe
-            elif high or np.linalg.norm(tcp[:2] - bxy) < CONTACT - 0.007:
-                # Above the block, or the fingers beside it, closer than a push's contact (a move at push height dragged
-                # it in 2 of 30 noisy episodes): lift clear of its top, move above the push start, come down.
-                lift = max(tcp[2], 2 * half + LIFT_CLEARANCE)
-                if not high:
-                    add(tcp[:2], tcp_quat, lift)
-                add(start, quat, lift)
-                add(start, quat)
-            else:
-                route = detour(tcp[:2], start, bxy)
-                if route is None:
+            if not aligned:
+                approach = self._approach(tcp, tcp_quat, start, quat, bxy, high, z)
+                if approach is None:
                     return None
-                for w in [*route, start]:
-                    add(w, quat)
-            add(end, quat)
+                keyframes += [self._push_keyframe(sim, *w) for w in approach]
+            keyframes.append(self._push_keyframe(sim, end, quat, z))
             bxy[a] = end[a] + s * CONTACT  # where the push leaves the block, and the TCP behind it
             tcp, tcp_quat, high = np.array([end[0], end[1], z]), quat, False
         if not all(in_bounds(k.position) for k in keyframes):
