@@ -179,9 +179,9 @@ class SlideBlockToColorTarget(Task):
         half = BLOCK_HALF * self.block_scale
         block_world, block_quat = sim.body_pose("block/")
         block = self.to_base(sim, block_world)
-        up = quat_to_matrix(block_quat)[:, 2]
+        up = quat_to_matrix(block_quat)[2]  # the world-z component of each of the cube's axes
         if abs(block[2] - half) > 0.01 or np.degrees(np.arccos(np.clip(np.abs(up).max(), -1.0, 1.0))) > 20:
-            return None  # tipped (some face no longer points up) or lifted off the table
+            return None  # tipped (no face points up) or lifted off the table
         if self.success(sim):
             return []
         target = np.array(TARGETS[self.variation][2])

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 from nsactor.envs import make_env
-from nsactor.envs.geometry import euler_xyz_deg_to_quat
+from nsactor.envs.geometry import euler_xyz_deg_to_quat, quat_multiply
 
 TASK = "slide_block_to_color_target"
 
@@ -55,6 +55,12 @@ def test_nothing_left_on_success_and_no_move_for_a_tipped_block(env):
     env.sim.set_free_pose("block/", pos + np.array([0, 0, 0.02]), euler_xyz_deg_to_quat([45.0, 0.0, 0.0]))
     env.sim.forward()
     assert env.task.replan(env.sim) is None
+    # a cube resting on a side face, turned about the vertical, is not tipped: it still gets pushes
+    env.reset_scene(0)
+    quat = quat_multiply(euler_xyz_deg_to_quat([0.0, 0.0, 45.0]), euler_xyz_deg_to_quat([90.0, 0.0, 0.0]))
+    env.sim.set_free_pose("block/", pos, quat)
+    env.sim.forward()
+    assert env.task.replan(env.sim)
 
 
 def test_experts_that_plan_from_the_initial_scene_only_do_not_replan():
