@@ -3,7 +3,8 @@
 - parameter counts of the ``paper`` and ``cpu`` presets (all, and trainable: the tokenizer is frozen);
 - the ``cpu`` preset's training step at ``model.batch_size`` (8: loss forward + backward + LAMB step), the same step
   of the ``predictor=none`` ablation (their difference is the next-scale branch's share), and the inference at
-  batch 1 with and without the transformer's KV cache;
+  batch 1 with and without the transformer's KV cache and of the ablation; each pair is timed in alternating rounds
+  (``model.repeats`` rounds; medians), because this host's speed drifts by tens of percent within minutes;
 - achieved GFLOP/s of the training step (FLOPs counted by ``torch.utils.flop_counter``) against a matmul peak
   measured in the same run;
 - the ``paper`` preset: one no-grad forward at batch 1 on the CPU (time and resident-memory increase).
@@ -21,7 +22,7 @@ import psutil
 import torch
 from nsactor.envs import keys as K
 from nsactor.envs import make_env
-from nsactor.envs.benchmarks import time_call
+from nsactor.envs.benchmarks import interleaved_ms
 from nsactor.envs.geometry import quat_to_discrete_euler
 from nsactor.envs.keys import EPISODE_ID, INSTRUCTION_ID, IS_KEYFRAME, NERF_VALID, ROT_BINS
 from nsactor.modules.teachers import SemanticLabelTeacher
@@ -70,33 +71,52 @@ def matmul_peak_gflops(n: int = 2048, repeats: int = 10) -> float:
     return 2 * n**3 * repeats / (time.perf_counter() - t0) / 1e9
 
 
+def _train_step_of(model_cfg: NSactorConfig, enc, teacher, batch):
+    """``(actor, loss, step)``: one loss forward + backward + LAMB step on ``batch`` per ``step()`` call."""
+    a = make_actor(model_cfg, enc)
+    lo = make_loss(a, teacher)
+    o = make_optimizer(lo)
+
+    def train_step():
+        losses = lo(batch)
+        o.zero_grad()
+        NSactorLoss.total(losses).backward()
+        o.step()
+
+    return a, lo, train_step
+
+
+def step_time_ratio(batch_size: int = 8, rounds: int = 6, calls: int = 4, seed: int = 0) -> dict:
+    """The ``cpu`` preset's training step against the ``predictor=none`` ablation's, timed in alternating rounds
+    (:func:`interleaved_ms`): ``{"ms": {"var": ms, "none": ms}, "ratio": var / none, "batch_size", "threads"}``.
+    ``recipes/compare.py budget=time`` gives the ablation ``ratio`` times the steps (equal wall time)."""
+    torch.manual_seed(seed)
+    enc = language_encoder()
+    batch, labels = observation_batch(int(batch_size), nerf_views=0, seed=seed)
+    teacher = SemanticLabelTeacher(labels, enc)
+    steps = {p: _train_step_of(NSactorConfig.cpu(predictor=p), enc, teacher, batch)[2] for p in ("var", "none")}
+    ms = interleaved_ms(steps, rounds, calls)
+    return {"ms": ms, "ratio": ms["var"] / ms["none"], "batch_size": int(batch_size),
+            "threads": torch.get_num_threads(), "rounds": int(rounds), "calls": int(calls)}
+
+
 def model_suite(cfg, seed: int = 0) -> dict:
     torch.manual_seed(seed)
     out: dict = {"params": {}, "params_trainable": {}}
     enc = language_encoder()
     batch, labels = observation_batch(int(cfg.batch_size), seed=seed)
     teacher = SemanticLabelTeacher(labels, enc)
+    rounds, calls = int(cfg.repeats), 2
 
-    # cpu preset: training step and inference, and the predictor=none ablation's step (the branch's share)
-    def step_of(model_cfg):
-        a = make_actor(model_cfg, enc)
-        lo = make_loss(a, teacher)
-        o = make_optimizer(lo)
-
-        def train_step():
-            losses = lo(batch)
-            o.zero_grad()
-            NSactorLoss.total(losses).backward()
-            o.step()
-
-        return a, lo, train_step
-
-    actor, loss, train_step = step_of(NSactorConfig.cpu())
+    # cpu preset: training step and inference, and the predictor=none ablation's step (the branch's share), timed
+    # in alternating rounds so that the host's drift does not go into their difference
+    actor, loss, train_step = _train_step_of(NSactorConfig.cpu(), enc, teacher, batch)
+    ablation, _, ablation_step = _train_step_of(NSactorConfig.cpu(predictor="none"), enc, teacher, batch)
     out["params"]["cpu"] = count_parameters(loss)
     out["params_trainable"]["cpu"] = count_parameters(loss, trainable_only=True)
-    out["train_step_ms"] = time_call(train_step, int(cfg.repeats))
-    _, _, ablation_step = step_of(NSactorConfig.cpu(predictor="none"))
-    out["train_step_ms_predictor_none"] = time_call(ablation_step, int(cfg.repeats))
+    ms = interleaved_ms({"var": train_step, "none": ablation_step}, rounds, calls)
+    out["train_step_ms"] = ms["var"]
+    out["train_step_ms_predictor_none"] = ms["none"]
     out["branch_share_ms"] = out["train_step_ms"] - out["train_step_ms_predictor_none"]
     with FlopCounterMode(display=False) as counter:
         train_step()
@@ -108,13 +128,20 @@ def model_suite(cfg, seed: int = 0) -> dict:
 
     actor.eval()
     one = batch[:1].clone()
+    ablation.eval()
+
+    def infer(kv: bool):
+        def call():
+            # the switch is the network's (an attribute set on the actor was read by nothing: both were cached)
+            actor.net.use_kv_cache = kv
+            actor(one.clone())
+        return call
+
     with torch.no_grad():
-        # the switch is the network's (an attribute set on the actor was read by nothing: both figures were cached)
-        actor.net.use_kv_cache = True
-        out["infer_ms_kv"] = time_call(lambda: actor(one.clone()), int(cfg.repeats))
-        actor.net.use_kv_cache = False
-        out["infer_ms_nokv"] = time_call(lambda: actor(one.clone()), int(cfg.repeats))
-        actor.net.use_kv_cache = True
+        ms = interleaved_ms({"kv": infer(True), "nokv": infer(False), "none": lambda: ablation(one.clone())},
+                            rounds, 4)
+    actor.net.use_kv_cache = True
+    out["infer_ms_kv"], out["infer_ms_nokv"], out["infer_ms_predictor_none"] = ms["kv"], ms["nokv"], ms["none"]
     out["batch_size"] = int(cfg.batch_size)
 
     # paper preset: build, count, one no-grad forward at batch 1

@@ -72,6 +72,27 @@ def time_call(fn, repeats: int, warmup: int = 2) -> float:
     return float(np.median(times))
 
 
+def interleaved_ms(fns: dict, rounds: int, calls: int = 1, warmup: int = 2) -> dict[str, float]:
+    """Median wall time (ms) of each ``fns[name]()``, measured in alternating rounds of ``calls`` calls each.
+
+    On a host whose speed drifts by tens of percent within minutes, timing one function after the other puts the
+    drift into their difference; alternating rounds spread it over both.
+    """
+    if int(rounds) < 1 or int(calls) < 1:
+        raise ValueError(f"rounds and calls must be >= 1, got rounds={rounds!r}, calls={calls!r}")
+    for fn in fns.values():
+        for _ in range(warmup):
+            fn()
+    times: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(int(rounds)):
+        for name, fn in fns.items():
+            for _ in range(int(calls)):
+                t0 = time.perf_counter()
+                fn()
+                times[name].append((time.perf_counter() - t0) * 1000.0)
+    return {name: float(np.median(t)) for name, t in times.items()}
+
+
 def physics_steps_per_second(env, steps: int = 5000) -> float:
     m, d = env.sim.model, env.sim.data
     t0 = time.perf_counter()

@@ -11,7 +11,7 @@ sim:
   nerf_views: 19
 model:
   batch_size: 8         # the default training batch of bc_multitask
-  repeats: 10           # the median of this many timed calls (time_call)
+  repeats: 10           # alternating rounds (2 training steps / 4 inferences per model each); medians
   paper_forward: true  # one no-grad paper-preset forward at batch 1 on the CPU (tens of seconds, several GB)
 rlbench:                # the RLBench data path: collect -> export (5 cameras) -> import
   src: null             # an existing RLBench folder: import it only
