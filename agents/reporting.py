@@ -76,7 +76,10 @@ def results_markdown(runs: list[dict], title: str = "NSactor results") -> str:
         by_method[r["method"]].append(r)
     r0 = runs[0]
     seeds = sorted({r["seed"] for r in runs})
-    setup = (f"{r0['demos_per_task']} demos per task, {r0['steps']} training steps, seeds {seeds} "
+    steps = {r["method"]: r["steps"] for r in runs}
+    steps_text = (f"{r0['steps']} training steps" if len(set(steps.values())) == 1 else
+                  "training steps " + ", ".join(f"{m} {n}" for m, n in steps.items()))
+    setup = (f"{r0['demos_per_task']} demos per task, {steps_text}, seeds {seeds} "
              f"({len(seeds)} seed{'s' if len(seeds) > 1 else ''}), success rates in % as mean±std over seeds")
     out = [f"# {title}", ""]
     out += ["## Table I: multi-task performance (final checkpoint)", "",

@@ -1,10 +1,16 @@
-"""Train and evaluate NSactor and the ``predictor=none`` ablation with identical data, steps and seeds, and write
-one results table with both rows (mean +- std over seeds).
+"""Train and evaluate NSactor and the ``predictor=none`` ablation with identical data, steps and seeds; write one
+results table with both rows (mean +- std over seeds), the paired difference per seed with a bootstrap interval,
+and ``compare.json``.
 
-    python recipes/compare.py seeds=[0,1,2] out=runs/compare "overrides=[train.steps=2000]"
+    python recipes/compare.py seeds=[0,1,2]                    # equal steps (the default budget of bc_multitask)
+    python recipes/compare.py seeds=[0,1,2] budget=both        # + equal wall time: the ablation gets the steps
+                                                               #   that fit in NSactor's training time
+    python recipes/compare.py seeds=[0,1,2] run_missing=false  # report the runs finished so far, train nothing
 
-Each run is ``recipes/bc_multitask.py`` in ``out/<method>_seed<k>`` (resumable: a finished run is reused);
-the demos are shared (same ``data`` settings and demo seed).
+Each run is ``recipes/bc_multitask.py`` in ``out/<method>_seed<k>`` (equal steps) or ``out/<method>_time_seed<k>``
+(equal time), resumable: a finished run is reused, a killed one continues, so a comparison can span sessions. The
+runs go in pairs (every method of seed k, then seed k+1), so a partial comparison is already paired. The demos are
+shared (same ``data`` settings and demo seed), and every run is evaluated on the same seeded episodes.
 """
 
 from __future__ import annotations
@@ -15,29 +21,141 @@ import sys
 from pathlib import Path
 
 import hydra
+import numpy as np
+from nsactor.agents.comparison import difference_markdown, paired_difference, per_seed_success
 from nsactor.agents.reporting import bar_chart, results_markdown
-from omegaconf import DictConfig
+from nsactor.envs.data.io import atomic_write_json
+from omegaconf import DictConfig, OmegaConf
 
 HERE = Path(__file__).resolve().parent
+BUDGETS = ("steps", "time", "both")
+
+
+def run_dir(out: Path, method: str, seed: int, budget: str) -> Path:
+    return out / (f"{method}_seed{seed}" if budget == "steps" else f"{method}_time_seed{seed}")
+
+
+def bc_config(overrides: list[str]) -> DictConfig:
+    """``bc_multitask.yaml`` with the comparison's overrides (for the step count they set)."""
+    base = OmegaConf.load(HERE / "bc_multitask.yaml")
+    plain = [o for o in overrides if not o.startswith(("+", "~"))]
+    return OmegaConf.merge(base, OmegaConf.from_dotlist(plain)) if plain else base
+
+
+def time_ratio(cfg: DictConfig, out: Path, bc: DictConfig) -> dict:
+    """NSactor's step time over the ablation's: given (``time_ratio=R``), kept from an earlier call of this
+    comparison (``compare.json``, so a resumed comparison keeps its step counts), or measured now in alternating
+    rounds on the default batch (``agents.benchmarks.step_time_ratio``)."""
+    if cfg.time_ratio is not None:
+        ratio = float(cfg.time_ratio)
+        if not ratio > 0:
+            raise ValueError(f"time_ratio must be > 0, got {cfg.time_ratio!r}")
+        return {"ratio": ratio, "source": "given"}
+    previous = out / "compare.json"
+    if previous.exists():
+        kept = json.loads(previous.read_text()).get("equal_time", {}).get("time_ratio")
+        if kept:
+            return kept | {"source": "kept from an earlier call"}
+    import torch
+    from nsactor.agents.benchmarks import step_time_ratio
+
+    torch.set_num_threads(int(bc.threads))
+    print(f"measuring the step-time ratio (batch {bc.train.batch_size}, {bc.threads} threads) ...")
+    return step_time_ratio(int(bc.train.batch_size)) | {"source": "measured"}
+
+
+def train_missing(cfg: DictConfig, out: Path, budget: str, steps: dict[str, int]) -> None:
+    for seed in cfg.seeds:
+        for method in cfg.methods:
+            if budget == "time" and method == cfg.methods[0]:
+                continue  # the reference's equal-time run is its equal-steps run
+            d = run_dir(out, method, int(seed), budget)
+            if (d / "run.json").exists() or not cfg.run_missing:
+                continue
+            cmd = [sys.executable, str(HERE / "bc_multitask.py"), *list(cfg.overrides), f"model.predictor={method}",
+                   f"seed={seed}", f"out={d}", "resume=true"]
+            if budget == "time":
+                cmd.append(f"train.steps={steps[method]}")
+            print("running:", " ".join(cmd[1:]), flush=True)
+            subprocess.run(cmd, check=True)
+
+
+def collect(cfg: DictConfig, out: Path, budget: str) -> tuple[list[dict], dict[str, dict[int, list[dict]]]]:
+    """The finished runs and, per method and seed, their evaluation episodes."""
+    runs, episodes = [], {m: {} for m in cfg.methods}
+    for seed in cfg.seeds:
+        for method in cfg.methods:
+            ref = budget == "time" and method == cfg.methods[0]
+            d = run_dir(out, method, int(seed), "steps" if ref else budget)
+            if not (d / "run.json").exists():
+                continue
+            runs.append(json.loads((d / "run.json").read_text()))
+            episodes[method][int(seed)] = json.loads((d / "eval.json").read_text())["episodes"]
+    return runs, episodes
+
+
+def summary(cfg: DictConfig, runs: list[dict], episodes: dict, label: str) -> tuple[dict, str]:
+    ref = cfg.methods[0]
+    success = per_seed_success(runs)
+    section = {"success": success,
+               "mean": {m: {"mean": float(np.mean([s["mean"] for s in per.values()])),
+                            "std": float(np.std([s["mean"] for s in per.values()])), "seeds": len(per)}
+                        for m, per in success.items()},
+               "difference": {}}
+    text = ""
+    for other in cfg.methods[1:]:
+        if not (set(episodes[ref]) & set(episodes[other])):
+            continue
+        diff = paired_difference(episodes[ref], episodes[other], n_boot=int(cfg.n_boot), level=float(cfg.level))
+        section["difference"][other] = diff
+        text += "\n" + difference_markdown(diff, "NSactor" if ref == "var" else ref, f"predictor={other}",
+                                           f"Paired difference, {label}")
+    return section, text
 
 
 @hydra.main(config_path=".", config_name="compare", version_base="1.3")
 def main(cfg: DictConfig) -> None:
+    if cfg.budget not in BUDGETS:
+        raise ValueError(f"budget must be one of {BUDGETS}, got {cfg.budget!r}")
+    if len(cfg.methods) < 2:
+        raise ValueError(f"methods needs a reference and at least one other method, got {list(cfg.methods)}")
     out = Path(cfg.out)
-    runs = []
-    for method in cfg.methods:
-        for seed in cfg.seeds:
-            run_dir = out / f"{method}_seed{seed}"
-            if not (run_dir / "run.json").exists():
-                cmd = [sys.executable, str(HERE / "bc_multitask.py"), f"model.predictor={method}", f"seed={seed}",
-                       f"out={run_dir}", "resume=true", *list(cfg.overrides)]
-                print("running:", " ".join(cmd[1:]))
-                subprocess.run(cmd, check=True)
-            runs.append(json.loads((run_dir / "run.json").read_text()))
     out.mkdir(parents=True, exist_ok=True)
-    (out / "results.md").write_text(results_markdown(runs, title="NSactor vs the predictor=none ablation"))
-    bar_chart(runs, out / "success_per_task.png")
-    print((out / "results.md").read_text())
+    bc = bc_config(list(cfg.overrides))
+    report: dict = {"seeds": [int(s) for s in cfg.seeds], "methods": list(cfg.methods), "reference": cfg.methods[0],
+                    "overrides": list(cfg.overrides), "budget": cfg.budget}
+    budgets = ["steps", "time"] if cfg.budget == "both" else [cfg.budget]
+    steps = {m: int(bc.train.steps) for m in cfg.methods}
+    if "time" in budgets:
+        ratio = time_ratio(cfg, out, bc)
+        steps = {m: int(bc.train.steps) if m == cfg.methods[0] else int(round(bc.train.steps * ratio["ratio"]))
+                 for m in cfg.methods}
+        report["equal_time"] = {"time_ratio": ratio, "steps": steps}
+        atomic_write_json(out / "compare.json", report)  # the ratio is kept before any run starts
+    text = ""
+    for budget in budgets:
+        train_missing(cfg, out, budget, steps)
+        runs, episodes = collect(cfg, out, budget)
+        if not runs:
+            print(f"no finished runs for budget={budget} in {out}")
+            continue
+        label = "equal steps" if budget == "steps" else "equal wall time"
+        section, diff_text = summary(cfg, runs, episodes, label)
+        section["run_steps"] = {r["method"]: r["steps"] for r in runs}  # as the runs recorded them
+        key = "equal_steps" if budget == "steps" else "equal_time"
+        report[key] = report.get(key, {}) | section
+        title = f"NSactor vs the predictor=none ablation, {label}"
+        text += results_markdown(runs, title=title) + diff_text + "\n"
+        bar_chart(runs, out / f"success_per_task_{budget}.png")
+    first = report.get("equal_steps") or report.get("equal_time")
+    if first:  # the issue's summary keys: per method, seed and task the success rate, and the difference
+        report["success"] = {m: {s: v["tasks"] for s, v in per.items()} for m, per in first["success"].items()}
+        if first["difference"]:
+            d = next(iter(first["difference"].values()))
+            report["difference"] = {k: d[k] for k in ("mean", "ci_low", "ci_high", "level")}
+    atomic_write_json(out / "compare.json", report)
+    (out / "results.md").write_text(text)
+    print(text)
 
 
 if __name__ == "__main__":

@@ -1,8 +1,14 @@
-# python recipes/compare.py seeds=[0,1,2] out=runs/compare [any bc_multitask override, e.g. train.steps=500]
+# python recipes/compare.py seeds=[0,1,2] out=runs/compare budget=both ["overrides=['train.steps=500']"]
 methods: [var, none]      # model.predictor of each row: NSactor and the GNFactor-like ablation
 seeds: [0]
 out: runs/compare
 overrides: []             # extra bc_multitask overrides applied to every run, e.g. ['train.steps=500']
+budget: steps             # steps: equal steps | time: equal wall time (the others get steps x time_ratio) | both
+time_ratio: null          # NSactor's step time / the ablation's; null: measured once in alternating rounds
+                          # (agents.benchmarks.step_time_ratio) and kept in compare.json for resumed calls
+run_missing: true         # false: train nothing, report the runs finished so far (paired seeds only)
+n_boot: 10000             # paired-bootstrap resamples over episodes for the difference's interval
+level: 0.95
 
 hydra:
   run:

@@ -1,0 +1,116 @@
+"""NSactor against its ablation: per-seed success, the paired difference and its bootstrap interval.
+
+Two methods evaluated on the same seeds and the same seeded episodes (``recipes/bc_multitask.py`` gives every
+training seed the same evaluation seed, so episode ``(task, index, scene seed)`` is the same scene for both) are
+compared episode by episode. The statistic is the difference of the mean success over tasks (every task weighs the
+same, as in Table I), averaged over seeds. Its interval comes from a paired bootstrap over episodes: within every
+(seed, task) stratum the same resampled episode indices are drawn for both methods, so the scene-to-scene variation
+both share cancels and what remains is the variation of their difference.
+
+The interval is over episodes only: with three training seeds a bootstrap over seeds says little, so the per-seed
+differences are reported next to it for the reader to judge the spread between seeds.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+
+import numpy as np
+
+EpisodeKey = tuple[str, int, int]  # (task, index, scene seed)
+
+
+def _outcomes(episodes: list[dict]) -> dict[str, dict[EpisodeKey, bool]]:
+    by_task: dict[str, dict[EpisodeKey, bool]] = defaultdict(dict)
+    for e in episodes:
+        by_task[e["task"]][(e["task"], int(e["index"]), int(e["seed"]))] = bool(e["success"])
+    return by_task
+
+
+def paired_strata(episodes_a: dict[int, list[dict]], episodes_b: dict[int, list[dict]]
+                  ) -> dict[tuple[int, str], tuple[np.ndarray, np.ndarray]]:
+    """``{(seed, task): (success_a [n], success_b [n])}`` over the episodes both methods ran, aligned by episode.
+
+    ``episodes_*``: per training seed, the ``episodes`` list of that run's ``eval.json``. A seed or task that only
+    one method has, or episodes that do not pair up (different evaluation seeds), raise ``ValueError``.
+    """
+    seeds = sorted(set(episodes_a) & set(episodes_b))
+    if not seeds:
+        raise ValueError(f"no training seed in common: {sorted(episodes_a)} against {sorted(episodes_b)}")
+    strata = {}
+    for s in seeds:
+        a, b = _outcomes(episodes_a[s]), _outcomes(episodes_b[s])
+        if set(a) != set(b):
+            raise ValueError(f"seed {s}: the methods evaluated different tasks: {sorted(a)} against {sorted(b)}")
+        for task in sorted(a):
+            if set(a[task]) != set(b[task]):
+                raise ValueError(f"seed {s}, task {task!r}: the episodes (index, scene seed) differ between the "
+                                 "methods; both must be evaluated with the same eval.seed and episodes_per_task")
+            keys = sorted(a[task])
+            strata[(s, task)] = (np.array([a[task][k] for k in keys], dtype=np.float64),
+                                 np.array([b[task][k] for k in keys], dtype=np.float64))
+    return strata
+
+
+def paired_difference(episodes_a: dict[int, list[dict]], episodes_b: dict[int, list[dict]], n_boot: int = 10000,
+                      level: float = 0.95, rng_seed: int = 0) -> dict:
+    """Mean success of A minus B (fractions; mean over tasks, then over seeds) with a paired-bootstrap interval.
+
+    Returns ``{mean, ci_low, ci_high, level, n_boot, per_seed: {seed: difference}, per_task: {task: difference
+    averaged over seeds}, episodes: paired episodes per method}``.
+    """
+    if not 0 < level < 1:
+        raise ValueError(f"level must be in (0, 1), got {level!r}")
+    if int(n_boot) < 1:
+        raise ValueError(f"n_boot must be >= 1, got {n_boot!r}")
+    strata = paired_strata(episodes_a, episodes_b)
+    seeds = sorted({s for s, _ in strata})
+    rng = np.random.default_rng(rng_seed)
+    per_seed, per_task = {}, defaultdict(list)
+    boot_S_N = np.zeros((len(seeds), int(n_boot)))
+    for i, s in enumerate(seeds):
+        tasks = [t for ss, t in strata if ss == s]
+        diffs, boot_T_N = [], []
+        for t in tasks:
+            xa, xb = strata[(s, t)]
+            d_E = xa - xb
+            diffs.append(d_E.mean())
+            per_task[t].append(d_E.mean())
+            idx_NE = rng.integers(0, len(d_E), size=(int(n_boot), len(d_E)))
+            boot_T_N.append(d_E[idx_NE].mean(axis=1))
+        per_seed[s] = float(np.mean(diffs))
+        boot_S_N[i] = np.mean(boot_T_N, axis=0)
+    boot_N = boot_S_N.mean(axis=0)
+    alpha = (1.0 - level) / 2.0
+    return {"mean": float(np.mean(list(per_seed.values()))),
+            "ci_low": float(np.quantile(boot_N, alpha)), "ci_high": float(np.quantile(boot_N, 1.0 - alpha)),
+            "level": float(level), "n_boot": int(n_boot), "per_seed": per_seed,
+            "per_task": {t: float(np.mean(v)) for t, v in per_task.items()},
+            "episodes": int(sum(len(xa) for xa, _ in strata.values()))}
+
+
+def per_seed_success(runs: list[dict]) -> dict[str, dict[str, dict]]:
+    """``{method: {seed: {"tasks": {task: rate}, "mean": rate, "generalization": {task: rate}}}}`` of run.json
+    dicts (the ``compare.json`` layout; seeds as strings, as JSON keys are)."""
+    out: dict[str, dict[str, dict]] = defaultdict(dict)
+    for r in runs:
+        final = r.get("final", {})
+        out[r["method"]][str(r["seed"])] = {"tasks": final,
+                                             "mean": float(np.mean(list(final.values()))) if final else float("nan"),
+                                             "generalization": r.get("generalization", {})}
+    return dict(out)
+
+
+def difference_markdown(diff: dict, a: str, b: str, title: str) -> str:
+    """The paired difference as a short markdown section (points of mean success)."""
+    pct = 100.0
+    lines = [f"## {title}", "",
+             f"{a} minus {b}, mean success over the ten tasks, averaged over seeds: **{pct * diff['mean']:+.1f} "
+             f"points** ({100 * diff['level']:.0f}% paired-bootstrap interval over episodes "
+             f"[{pct * diff['ci_low']:+.1f}, {pct * diff['ci_high']:+.1f}], {diff['n_boot']} resamples, "
+             f"{diff['episodes']} paired episodes per method).", "",
+             "| seed | difference (points) |", "|---|---|"]
+    lines += [f"| {s} | {pct * d:+.1f} |" for s, d in diff["per_seed"].items()]
+    lines += ["", "| task | difference (points, mean over seeds) |", "|---|---|"]
+    lines += [f"| {t} | {pct * d:+.1f} |" for t, d in diff["per_task"].items()]
+    return "\n".join(lines) + "\n"

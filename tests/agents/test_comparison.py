@@ -1,0 +1,63 @@
+"""The paired comparison of two methods: episodes aligned per seed and task, the difference and its interval."""
+
+import numpy as np
+import pytest
+from nsactor.agents.comparison import difference_markdown, paired_difference, paired_strata, per_seed_success
+
+
+def _episodes(successes: dict[str, list[bool]], eval_seed: int = 1000) -> list[dict]:
+    return [{"task": t, "index": i, "seed": eval_seed + 17 * i + len(t), "success": s}
+            for t, ss in successes.items() for i, s in enumerate(ss)]
+
+
+def test_identical_methods_differ_by_zero_with_a_zero_interval():
+    eps = {0: _episodes({"a": [True, False, True, False], "b": [False, False, True, True]})}
+    d = paired_difference(eps, eps, n_boot=500)
+    assert d["mean"] == 0.0 and d["ci_low"] == 0.0 and d["ci_high"] == 0.0  # paired: shared variation cancels
+    assert d["episodes"] == 8 and d["per_seed"] == {0: 0.0}
+
+
+def test_difference_is_mean_over_tasks_then_seeds_and_the_interval_brackets_it():
+    rng = np.random.default_rng(0)
+    a, b = {}, {}
+    for s in (0, 1, 2):
+        xa = {t: list(rng.random(25) < 0.6) for t in ("t1", "t2")}
+        xb = {t: [x and rng.random() < 0.5 for x in xa[t]] for t in xa}  # B succeeds only where A does, half as often
+        a[s], b[s] = _episodes(xa), _episodes(xb)
+    d = paired_difference(a, b, n_boot=2000)
+    def rate(eps, t):
+        return np.mean([e["success"] for e in eps if e["task"] == t])
+
+    expected = np.mean([np.mean([rate(a[s], t) - rate(b[s], t) for t in ("t1", "t2")]) for s in (0, 1, 2)])
+    assert d["mean"] == pytest.approx(expected)
+    assert 0 < d["ci_low"] < d["mean"] < d["ci_high"]  # B never beats A on a scene: the interval is above zero
+    assert set(d["per_task"]) == {"t1", "t2"} and set(d["per_seed"]) == {0, 1, 2}
+
+
+def test_episodes_that_do_not_pair_up_are_refused():
+    a = {0: _episodes({"a": [True, False]})}
+    with pytest.raises(ValueError, match="different tasks"):
+        paired_strata(a, {0: _episodes({"b": [True, False]})})
+    with pytest.raises(ValueError, match="eval.seed"):
+        paired_strata(a, {0: _episodes({"a": [True, False]}, eval_seed=5)})
+    with pytest.raises(ValueError, match="no training seed in common"):
+        paired_strata(a, {1: a[0]})
+    with pytest.raises(ValueError, match="level"):
+        paired_difference(a, a, level=1.5)
+
+
+def test_only_seeds_both_methods_have_are_paired():
+    a = {0: _episodes({"a": [True, True]}), 1: _episodes({"a": [True, True]})}
+    b = {0: _episodes({"a": [False, True]})}
+    d = paired_difference(a, b, n_boot=100)
+    assert d["per_seed"] == {0: 0.5} and d["episodes"] == 2
+
+
+def test_per_seed_success_and_markdown():
+    runs = [{"method": "NSactor", "seed": 0, "final": {"a": 0.5, "b": 0.25}, "generalization": {}},
+            {"method": "NSactor", "seed": 1, "final": {"a": 1.0, "b": 0.0}, "generalization": {}}]
+    s = per_seed_success(runs)
+    assert s["NSactor"]["0"]["mean"] == 0.375 and s["NSactor"]["1"]["tasks"] == {"a": 1.0, "b": 0.0}
+    d = paired_difference({0: _episodes({"a": [True, True]})}, {0: _episodes({"a": [False, True]})}, n_boot=50)
+    text = difference_markdown(d, "NSactor", "predictor=none", "Paired difference")
+    assert "+50.0 points" in text and "| 0 | +50.0 |" in text

@@ -1,0 +1,79 @@
+"""compare.py: the report from finished runs (paired difference, compare.json) and the equal-wall-time budget."""
+
+import importlib.util
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from omegaconf import OmegaConf
+
+ROOT = Path(__file__).resolve().parents[2]
+TASKS = ("turn_tap", "phone_on_base")
+
+
+def _fake_run(d: Path, predictor: str, seed: int, steps: int, wins: dict[str, list[bool]]):
+    d.mkdir(parents=True)
+    episodes = [{"task": t, "index": i, "seed": 1000 + 7 * i + len(t), "success": s, "keyframes": 3}
+                for t, ss in wins.items() for i, s in enumerate(ss)]
+    final = {t: sum(ss) / len(ss) for t, ss in wins.items()}
+    method = "NSactor" if predictor == "var" else f"predictor={predictor}"
+    (d / "run.json").write_text(json.dumps({"method": method, "seed": seed, "final": final, "history": [],
+                                            "generalization": {}, "demos_per_task": 10, "steps": steps,
+                                            "episodes_per_task": 4, "generalization_episodes": 0}))
+    (d / "eval.json").write_text(json.dumps({"episodes": episodes}))
+
+
+def _compare(*args):
+    proc = subprocess.run([sys.executable, "recipes/compare.py", *args], cwd=ROOT, capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
+    return proc
+
+
+def test_report_of_finished_runs_pairs_seeds_and_writes_compare_json(tmp_path):
+    good, bad = [True, True, True, False], [True, False, False, False]
+    _fake_run(tmp_path / "var_seed0", "var", 0, 10, {t: good for t in TASKS})
+    _fake_run(tmp_path / "none_seed0", "none", 0, 10, {t: bad for t in TASKS})
+    _fake_run(tmp_path / "var_seed1", "var", 1, 10, {t: good for t in TASKS})  # its ablation run is not done
+    _compare(f"out={tmp_path}", "seeds=[0,1]", "run_missing=false", "n_boot=300")
+    report = json.loads((tmp_path / "compare.json").read_text())
+    assert report["seeds"] == [0, 1] and report["success"]["NSactor"]["0"] == {t: 0.75 for t in TASKS}
+    assert set(report["success"]["predictor=none"]) == {"0"}
+    assert report["difference"]["mean"] == 0.5  # only seed 0 is paired: 0.75 - 0.25 on both tasks
+    assert report["difference"]["ci_low"] <= 0.5 <= report["difference"]["ci_high"]
+    assert report["equal_steps"]["difference"]["none"]["per_seed"] == {"0": 0.5}
+    text = (tmp_path / "results.md").read_text()
+    assert "Paired difference, equal steps" in text and "+50.0 points" in text
+    assert (tmp_path / "success_per_task_steps.png").exists()
+
+
+def test_equal_time_budget_gives_the_ablation_steps_times_the_ratio(tmp_path):
+    _fake_run(tmp_path / "var_seed0", "var", 0, 10, {t: [True, False] for t in TASKS})
+    _fake_run(tmp_path / "none_time_seed0", "none", 0, 15, {t: [True, True] for t in TASKS})
+    _compare(f"out={tmp_path}", "seeds=[0]", "budget=time", "time_ratio=1.5", "run_missing=false", "n_boot=100",
+             "overrides=['train.steps=10']")
+    report = json.loads((tmp_path / "compare.json").read_text())
+    assert report["equal_time"]["steps"] == {"var": 10, "none": 15}
+    assert report["equal_time"]["time_ratio"] == {"ratio": 1.5, "source": "given"}
+    assert report["equal_time"]["difference"]["none"]["mean"] == -0.5
+    assert "equal_steps" not in report and "Paired difference, equal wall time" in (tmp_path / "results.md").read_text()
+
+
+def test_missing_runs_are_launched_in_pairs_with_the_time_budget_steps(tmp_path, monkeypatch):
+    spec = importlib.util.spec_from_file_location("compare_recipe", ROOT / "recipes" / "compare.py")
+    compare = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(compare)
+    launched = []
+    monkeypatch.setattr(compare.subprocess, "run", lambda cmd, check: launched.append(cmd[2:]))
+    cfg = OmegaConf.create({"seeds": [0, 1], "methods": ["var", "none"], "overrides": ["train.steps=10"],
+                            "run_missing": True})
+    _fake_run(tmp_path / "var_seed0", "var", 0, 10, {"turn_tap": [True]})
+    compare.train_missing(cfg, tmp_path, "steps", {"var": 10, "none": 10})
+    assert [(c[1], c[2]) for c in launched] == [("model.predictor=none", "seed=0"), ("model.predictor=var", "seed=1"),
+                                                ("model.predictor=none", "seed=1")]  # finished runs are reused
+    launched.clear()
+    compare.train_missing(cfg, tmp_path, "time", {"var": 10, "none": 15})
+    assert [c[-1] for c in launched] == ["train.steps=15", "train.steps=15"]  # only the ablation runs again
+    assert all(f"out={tmp_path / 'none_time_seed'}" in " ".join(c) for c in launched)
+    assert compare.bc_config(["train.steps=7", "+x=1"]).train.steps == 7
