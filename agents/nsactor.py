@@ -63,7 +63,9 @@ from . import keys as A
 
 VOLUME = "volume"  # [B, C, D, D, D] coarse encoder output v (read by the reconstruction loss)
 VOLUME_NS = "volume_ns"  # [B, C, D, D, D] the next-scale branch's refinement v_ns (predictor="var"; diagnostics)
+VOLUME_BASE = "volume_base"  # [B, C, D, D, D] the volume v_ns is added to (v, or the fine level's; diagnostics)
 PREDICTORS = ("var", "none")
+BRANCH_LEVELS = ("coarse", "fine")
 LOSS_KEYS = (A.LOSS_TRANS, A.LOSS_ROT, A.LOSS_OPEN, A.LOSS_COLLIDE, A.LOSS_RECON, A.LOSS_TOKEN)
 # Version of the model's parameter layout and config schema inside checkpoints; bump when either changes.
 MODEL_SCHEMA_VERSION = 3
@@ -122,6 +124,10 @@ class NSactorConfig:
         fine: the fine translation level (:class:`FineLevelConfig`; ``grid_size=0`` for a single level).
         map_size: side of the condensed 2D map ``M`` (paper 256).
         predictor: ``"var"`` (NSactor) or ``"none"`` (the GNFactor-like ablation, no condenser/VQVAE/transformer).
+        branch_level: the volume the next-scale branch refines: ``"coarse"`` (the paper's: the scene volume ``v``)
+            or ``"fine"`` (the fine cube's, the level that limits translation precision; needs a fine level whose
+            grid equals the coarse one, so that the condenser, tokenizer and expander keep their sizes). The
+            tokenizer is then pretrained on bird's-eye maps of the fine cubes.
         vqvae: tokenizer config (its image size must equal ``map_size``).
         transformer: next-scale transformer config (vocabulary / latent channels / scales follow ``vqvae``).
         heads: Q-head config; its ``in_channels``, ``grid_sizes`` and ``lang_dim`` follow this config.
@@ -144,6 +150,7 @@ class NSactorConfig:
     fine: FineLevelConfig = field(default_factory=FineLevelConfig)
     map_size: int = 256
     predictor: str = "var"
+    branch_level: str = "coarse"
     vqvae: VQVAEConfig = field(default_factory=VQVAEConfig)
     transformer: NextScaleTransformerConfig = field(default_factory=NextScaleTransformerConfig.paper)
     heads: QHeadsConfig = field(default_factory=lambda: QHeadsConfig(hidden=256, trans_hidden=64, pool="max"))
@@ -162,6 +169,11 @@ class NSactorConfig:
     def __post_init__(self):
         if self.predictor not in PREDICTORS:
             raise ValueError(f"predictor must be one of {PREDICTORS}, got {self.predictor!r}")
+        if self.branch_level not in BRANCH_LEVELS:
+            raise ValueError(f"branch_level must be one of {BRANCH_LEVELS}, got {self.branch_level!r}")
+        if self.predictor == "var" and self.branch_level == "fine" and self.fine.grid_size != self.grid_size:
+            raise ValueError(f"branch_level='fine' needs fine.grid_size equal to grid_size ({self.grid_size}), got "
+                             f"{self.fine.grid_size} (0: no fine level)")
         if self.predictor == "var" and self.vqvae.image_size != self.map_size:
             raise ValueError(f"vqvae.image_size ({self.vqvae.image_size}) must equal map_size ({self.map_size})")
         t, q = self.transformer, self.vqvae
@@ -391,7 +403,7 @@ class NSactorNet(nn.Module):
             keys += [A.Q_TRANS_FINE, A.FINE_BOX]
         keys += [A.Q_ROT, A.Q_OPEN, A.Q_COLLIDE, VOLUME, A.VOXELS]
         if self.cfg.predictor == "var":
-            keys += [A.TOKEN_LOGITS, A.TOKEN_TARGETS, VOLUME_NS]
+            keys += [A.TOKEN_LOGITS, A.TOKEN_TARGETS, VOLUME_NS, VOLUME_BASE]
         return keys
 
     def train(self, mode: bool = True):
@@ -470,12 +482,13 @@ class NSactorNet(nn.Module):
         cond = self.cond(torch.cat([lang, proprio], dim=-1)) if cfg.cond_dim else None
         voxels = self.voxelizer(points, colors)
         v = self.encoder(voxels, cond)
-        logits = targets = v_ns = None
+        logits = targets = v_ns = base = None
         field_ = v
-        if cfg.predictor == "var":
-            cached = self.use_kv_cache and not self.training
+        branch = cfg.predictor == "var"
+        cached = self.use_kv_cache and not self.training
+        if branch and cfg.branch_level == "coarse":
             v_ns, logits, targets = self.next_scale_refine(v, voxels, lang, cached=cached)
-            field_ = v + v_ns
+            base, field_ = v, v + v_ns
         q_trans = self.heads.translation(0, field_)
         fields = [field_]
         scene_box = torch.cat([self._lo, self._hi]).expand(B, 6)
@@ -495,6 +508,9 @@ class NSactorNet(nn.Module):
             if cond is not None and cfg.fine.context:
                 cond_fine = cond + self.fine_context(field_.amax(dim=(2, 3, 4)))
             v_fine = self.fine_encoder(fine_voxels, cond_fine, extra)
+            if branch and cfg.branch_level == "fine":
+                v_ns, logits, targets = self.next_scale_refine(v_fine, fine_voxels, lang, cached=cached)
+                base, v_fine = v_fine, v_fine + v_ns
             q_fine = self.heads.translation(1, v_fine)
             fields.append(v_fine)
             q_last, d_last = q_fine, cfg.fine.grid_size
@@ -505,7 +521,7 @@ class NSactorNet(nn.Module):
         q_rot, q_open, q_collide = self.heads.actions(fields, index, lang, proprio, current_rot_bins)
         outs = [q_trans] + ([q_fine, box] if q_fine is not None else []) + [q_rot, q_open, q_collide, v, voxels]
         if logits is not None:
-            outs += [logits, targets, v_ns]
+            outs += [logits, targets, v_ns, base]
         return tuple(outs)
 
 
@@ -580,7 +596,7 @@ class NSactorActor(TensorDictSequential):
             raise KeyError(f"{A.TARGET_POSITION!r} is the loss's teacher-forcing input; it must not reach the policy")
         td = super().forward(td, *args, **kwargs)
         if not self.training:
-            drop = [VOLUME, VOLUME_NS, A.TOKEN_LOGITS, A.TOKEN_TARGETS, A.Q_ROT, A.Q_OPEN, A.Q_COLLIDE,
+            drop = [VOLUME, VOLUME_NS, VOLUME_BASE, A.TOKEN_LOGITS, A.TOKEN_TARGETS, A.Q_ROT, A.Q_OPEN, A.Q_COLLIDE,
                     A.LANG_EMBEDDING, A.POINT_CLOUD, A.POINT_COLORS, A.CURRENT_ROT_BINS]
             if not self.record_visuals:
                 drop += [A.VOXELS, A.Q_TRANS, A.Q_TRANS_FINE, A.FINE_BOX]
@@ -733,7 +749,7 @@ class NSactorLoss(LossModule):
             diag |= {f"recon_{n}": v for n, v in parts.items()}
             if A.TOKEN_LOGITS in td.keys():  # where the branch's signal goes (issue 17)
                 diag["acc_token"] = (td.get(A.TOKEN_LOGITS).argmax(-1) == td.get(A.TOKEN_TARGETS)).float().mean()
-                v, v_ns = td.get(VOLUME).flatten(1), td.get(VOLUME_NS).flatten(1)
+                v, v_ns = td.get(VOLUME_BASE).flatten(1), td.get(VOLUME_NS).flatten(1)
                 diag["vns_ratio"] = (v_ns.norm(dim=-1) / v.norm(dim=-1).clamp_min(1e-12)).mean()  # |v_ns| / |v|
         return TensorDict({**losses, **diag}, batch_size=[])
 

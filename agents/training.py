@@ -279,15 +279,28 @@ class MixedDataset:
 def bev_maps(dataset, cfg: NSactorConfig, max_maps: int = 4096, batch: int = 32) -> torch.Tensor:
     """Bird's-eye maps of the dataset's keyframe observations (the maps the tokenizer is trained on)."""
     prep = PrepareInputs(cfg)
-    voxelizer = Voxelizer(cfg.voxelizer_config(0))
+    fine = cfg.branch_level == "fine"
+    voxelizer = Voxelizer(cfg.voxelizer_config(1 if fine else 0))
     data = dataset.data
     n = min(len(data), max_maps)
     idx = torch.linspace(0, len(data) - 1, n).long()
     maps = []
     for i in range(0, n, batch):
         rows = data[idx[i:i + batch]].clone()
-        maps.append(birds_eye_view(voxelizer(*prep.point_cloud(rows)), cfg.map_size, features=cfg.voxel_features))
+        # branch_level="fine": the fine cube around each row's label, as the network places it (without jitter)
+        boxes = fine_boxes(rows.get((K.ACTION, K.POSITION)).float(), cfg) if fine else None
+        maps.append(birds_eye_view(voxelizer(*prep.point_cloud(rows), boxes_B6=boxes), cfg.map_size,
+                                   features=cfg.voxel_features))
     return torch.cat(maps)
+
+
+def fine_boxes(position_B3: torch.Tensor, cfg: NSactorConfig) -> torch.Tensor:
+    """The fine cube ``[B, 6]`` around the coarse voxel of each position (``NSactorNet.fine_box`` without jitter)."""
+    b = torch.tensor(cfg.bounds, dtype=torch.float32)
+    lo, size = b[:3], (b[3:] - b[:3]) / cfg.grid_size
+    idx = torch.floor((position_B3 - lo) / size).clamp(0, cfg.grid_size - 1)
+    centre = lo + (idx + 0.5) * size
+    return torch.cat([centre - cfg.fine.half_size, centre + cfg.fine.half_size], dim=-1)
 
 
 def make_tokenizer(tok_cfg: DictConfig, cfg: NSactorConfig, dataset, out: Path, seed: int, progress: bool = True):
@@ -609,7 +622,7 @@ def branch_signal(actor: NSactorActor, dataset, other_instructions: list[str], b
     of ``other_instructions`` (relative L2 change of the volumes; the fraction of rows whose translation voxel, rotation
     bins or gripper change). A branch that reads the instruction changes ``v_ns`` more than the FiLM-conditioned
     encoder changes ``v``."""
-    from .nsactor import VOLUME, VOLUME_NS
+    from .nsactor import VOLUME_BASE, VOLUME_NS
 
     if actor.cfg.predictor != "var":
         raise ValueError(f"branch_signal needs predictor='var', the actor has {actor.cfg.predictor!r}")
@@ -629,14 +642,14 @@ def branch_signal(actor: NSactorActor, dataset, other_instructions: list[str], b
         b = data[i:i + batch_size]
         own = [names[j] for j in b.get(INSTRUCTION_ID).reshape(-1).tolist()]
         out = run(b, own)
-        v, v_ns = out.get(VOLUME).flatten(1), out.get(VOLUME_NS).flatten(1)
+        v, v_ns = out.get(VOLUME_BASE).flatten(1), out.get(VOLUME_NS).flatten(1)  # the volume v_ns refines
         ratios.append(v_ns.norm(dim=-1) / v.norm(dim=-1).clamp_min(1e-12))
         token_hits.append((out.get(A.TOKEN_LOGITS).argmax(-1) == out.get(A.TOKEN_TARGETS)).float().mean(-1))
         rows += len(own)
         key = A.Q_TRANS_FINE if A.Q_TRANS_FINE in out.keys() else A.Q_TRANS
         for t in other_instructions:
             alt = run(b, [t] * len(own))
-            for name, vol in (("v_ns", VOLUME_NS), ("v", VOLUME)):
+            for name, vol in (("v_ns", VOLUME_NS), ("v", VOLUME_BASE)):
                 a, o = alt.get(vol).flatten(1), out.get(vol).flatten(1)
                 change[t][name].append((a - o).norm(dim=-1) / o.norm(dim=-1).clamp_min(1e-12))
             change[t]["trans"].append((alt.get(key).flatten(1).argmax(-1) != out.get(key).flatten(1).argmax(-1))

@@ -246,3 +246,34 @@ def test_branch_signal_measures_the_refinement_tokens_and_instruction_changes(de
     assert actor.training  # left as it was
     with pytest.raises(ValueError, match="predictor='var'"):
         branch_signal(_agent(encoder, ds, predictor="none")[1], ds, ["x"])
+
+
+def test_branch_level_fine_refines_the_fine_cube(demos, encoder):
+    from nsactor.agents.nsactor import VOLUME, VOLUME_BASE, VOLUME_NS, FineLevelConfig
+    from nsactor.agents.training import bev_maps
+
+    batch, ds = _batch(demos, encoder)
+    cfg, actor, loss = _agent(encoder, ds, branch_level="fine")
+    net = actor.net
+    with torch.no_grad():
+        net.expander.expand.weight.normal_(0, 0.1)
+    seen = {}
+    net.fine_encoder.register_forward_hook(lambda m, i, o: seen.__setitem__("fine", o))
+    td = batch.copy()
+    td.set(A.TARGET_POSITION, batch[K.ACTION, K.POSITION].float())
+    out = actor.q_network(td)
+    # the branch refines the fine encoder's output, not the coarse volume, and the fine head reads the sum
+    assert torch.equal(out[VOLUME_BASE], seen["fine"]) and not torch.equal(out[VOLUME_BASE], out[VOLUME])
+    refined = out[VOLUME_BASE] + out[VOLUME_NS]
+    assert torch.allclose(out[A.Q_TRANS_FINE], net.heads.translation(1, refined), atol=1e-5)
+    losses = loss(batch)
+    (losses[A.LOSS_TRANS] + losses[A.LOSS_TOKEN]).backward()
+    assert net.transformer.head.weight.grad.abs().sum() > 0 and float(losses["vns_ratio"]) > 0
+    # the tokenizer's maps are bird's-eye views of the fine cubes
+    maps = bev_maps(ds, cfg, max_maps=4)
+    assert maps.shape == (4, 3, cfg.map_size, cfg.map_size) and not torch.equal(maps, bev_maps(ds, NSactorConfig.cpu(),
+                                                                                               max_maps=4))
+    with pytest.raises(ValueError, match="branch_level"):
+        NSactorConfig.cpu(branch_level="middle")
+    with pytest.raises(ValueError, match="fine.grid_size"):
+        NSactorConfig.cpu(branch_level="fine", fine=FineLevelConfig(grid_size=0))
