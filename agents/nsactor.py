@@ -66,6 +66,7 @@ VOLUME_NS = "volume_ns"  # [B, C, D, D, D] the next-scale branch's refinement v_
 VOLUME_BASE = "volume_base"  # [B, C, D, D, D] the volume v_ns is added to (v, or the fine level's; diagnostics)
 PREDICTORS = ("var", "none")
 BRANCH_LEVELS = ("coarse", "fine")
+TOKEN_MODES = ("soft", "hard")
 LOSS_KEYS = (A.LOSS_TRANS, A.LOSS_ROT, A.LOSS_OPEN, A.LOSS_COLLIDE, A.LOSS_RECON, A.LOSS_TOKEN)
 # Version of the model's parameter layout and config schema inside checkpoints; bump when either changes.
 MODEL_SCHEMA_VERSION = 3
@@ -135,6 +136,8 @@ class NSactorConfig:
         feat_dim: size of the 2D feature teacher's embedding regressed by the field.
         field: feature-field settings other than the sizes above.
         token_temperature: softmax temperature of the soft token embeddings.
+        token_mode: ``"soft"`` (the expected code embedding under the softmax) or ``"hard"`` (the argmax code, as VAR
+            decodes at inference, with a straight-through gradient into the softmax).
         lambda_token: weight of the auxiliary VAR cross-entropy.
         trans_label_sigma, rot_label_sigma: standard deviation (voxels / bins) of Gaussian-smoothed targets for the
             translation and rotation cross-entropies (RVT-style heatmap targets); 0 keeps PerAct's one-hot targets.
@@ -160,6 +163,7 @@ class NSactorConfig:
     condenser_reduced: int = 8
     field: FeatureFieldConfig = field(default_factory=FeatureFieldConfig.paper)
     token_temperature: float = 1.0
+    token_mode: str = "soft"
     lambda_token: float = 0.1
     trans_label_sigma: float = 0.0  # voxels; 0 = PerAct's one-hot translation target
     rot_label_sigma: float = 0.0  # bins; 0 = one-hot rotation targets
@@ -182,6 +186,8 @@ class NSactorConfig:
             raise ValueError("transformer vocab_size / z_channels / patch_nums must match the vqvae's")
         if t.cond_dim != self.lang_dim:
             raise ValueError(f"transformer.cond_dim ({t.cond_dim}) must equal lang_dim ({self.lang_dim})")
+        if self.token_mode not in TOKEN_MODES:
+            raise ValueError(f"token_mode must be one of {TOKEN_MODES}, got {self.token_mode!r}")
         if self.token_temperature <= 0:
             raise ValueError(f"token_temperature must be > 0, got {self.token_temperature}")
         if not isinstance(self.cond_dim, int) or self.cond_dim < 0:
@@ -428,6 +434,9 @@ class NSactorNet(nn.Module):
         else:
             logits = self.transformer(lang, teacher.x_BLCv_wo_first_l)
         probs = F.softmax(logits.float() / self.cfg.token_temperature, dim=-1)
+        if self.cfg.token_mode == "hard":  # the argmax code's embedding; gradient as if soft (straight-through)
+            hard = F.one_hot(probs.argmax(-1), probs.shape[-1]).to(probs)
+            probs = hard + probs - probs.detach()
         probs_per_scale = q.split_scales(probs)
         f_hat = q.soft_teacher_input_and_fhat(probs_per_scale).f_hat_BChw
         decoded = self.tokenizer.fhat_to_images(f_hat, clamp=False)

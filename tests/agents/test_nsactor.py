@@ -277,3 +277,22 @@ def test_branch_level_fine_refines_the_fine_cube(demos, encoder):
         NSactorConfig.cpu(branch_level="middle")
     with pytest.raises(ValueError, match="fine.grid_size"):
         NSactorConfig.cpu(branch_level="fine", fine=FineLevelConfig(grid_size=0))
+
+
+def test_hard_tokens_decode_the_argmax_codes_with_a_straight_through_gradient(demos, encoder):
+    batch, ds = _batch(demos, encoder, n=2)
+    _, actor, loss = _agent(encoder, ds, token_mode="hard")
+    net = actor.net
+    with torch.no_grad():
+        net.expander.expand.weight.normal_(0, 0.1)
+    td, vox = _voxels(actor, batch)
+    v = net.encoder(vox, torch.zeros(2, net.cfg.cond_dim))
+    v_ns, logits, _ = net.next_scale_refine(v, vox, td[A.LANG_EMBEDDING])
+    q = net.tokenizer.quantize
+    indices = [i.reshape(2, pn, pn) for i, pn in zip(q.split_scales(logits.argmax(-1)), q.patch_nums, strict=True)]
+    expected = net.expander(net.tokenizer.fhat_to_images(q.indices_to_fhat(indices), clamp=False))
+    assert torch.allclose(v_ns, expected, atol=1e-5)  # exactly the argmax codes, decoded
+    v_ns.square().sum().backward()
+    assert net.transformer.head.weight.grad.abs().sum() > 0  # the straight-through path reaches the transformer
+    with pytest.raises(ValueError, match="token_mode"):
+        NSactorConfig.cpu(token_mode="gumbel")
