@@ -140,7 +140,7 @@ def model_suite(cfg, seed: int = 0) -> dict:
     with torch.no_grad():
         ms = interleaved_ms({"kv": infer(True), "nokv": infer(False), "none": lambda: ablation(one.clone())},
                             rounds, 4)
-    actor.net.use_kv_cache = True
+    actor.net.use_kv_cache = actor.cfg.kv_cache
     out["infer_ms_kv"], out["infer_ms_nokv"], out["infer_ms_predictor_none"] = ms["kv"], ms["nokv"], ms["none"]
     out["batch_size"] = int(cfg.batch_size)
 

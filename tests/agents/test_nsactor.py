@@ -133,6 +133,9 @@ def test_kv_cached_inference_equals_teacher_forced(demos, encoder):
     for x, y in zip(a, b, strict=True):
         if x.is_floating_point():
             assert (x - y).abs().max() <= 1e-4
+    # the cpu preset infers in one masked pass (faster at 85 tokens), the paper preset with the cache; both overridable
+    assert _agent(encoder, ds)[1].net.use_kv_cache is False and NSactorConfig.paper().kv_cache
+    assert make_actor(NSactorConfig.cpu(), encoder, cached_inference=True).net.use_kv_cache is True
 
 
 def test_greedy_action_round_trips_the_labels(demos, encoder):
