@@ -454,12 +454,11 @@ class NSactorNet(nn.Module):
         """The fine cube ``[B, 6]`` (min xyz, max xyz): around the label's coarse voxel (+ jitter when training)
         if a target is given, else around the coarse argmax."""
         B, d = q_coarse_BDDD.shape[0], self.cfg.grid_size
-        size = (self._hi - self._lo) / d
         if target_B3 is not None:
-            idx = torch.floor((target_B3.float() - self._lo) / size).long().clamp(0, d - 1)
+            centre = coarse_voxel_centre(target_B3, self._lo, self._hi, d)
         else:
             idx = flat_to_index(q_coarse_BDDD.reshape(B, -1).argmax(-1), d)
-        centre = self._lo + (idx.float() + 0.5) * size
+            centre = self._lo + (idx.float() + 0.5) * ((self._hi - self._lo) / d)
         if target_B3 is not None and self.training and self.cfg.fine.jitter > 0:
             centre = centre + (torch.rand(B, 3, device=centre.device) * 2.0 - 1.0) * self.cfg.fine.jitter
         h = self.cfg.fine.half_size
@@ -625,6 +624,14 @@ class NSactorActor(TensorDictSequential):
 # ======================================================================================
 # Loss
 # ======================================================================================
+def coarse_voxel_centre(position_B3: torch.Tensor, lo_3: torch.Tensor, hi_3: torch.Tensor, d: int) -> torch.Tensor:
+    """Centre ``[B, 3]`` of the voxel of a ``d^3`` grid over ``[lo, hi]`` that contains each position (clipped into
+    the grid): where the fine cube of a label position is centred (``NSactorNet.fine_box`` before its jitter)."""
+    size = (hi_3 - lo_3) / d
+    idx = torch.floor((position_B3.float() - lo_3) / size).long().clamp(0, d - 1)
+    return lo_3 + (idx.float() + 0.5) * size
+
+
 def translation_index(position_B3: torch.Tensor, bounds, grid_size: int) -> torch.Tensor:
     """PerAct voxel label: flat index of the voxel containing each position (``[B]``, clipped into the grid)."""
     b = torch.as_tensor(bounds, dtype=torch.float32, device=position_B3.device)

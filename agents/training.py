@@ -51,6 +51,7 @@ from .nsactor import (
     NSactorConfig,
     NSactorLoss,
     PrepareInputs,
+    coarse_voxel_centre,
     make_actor,
     make_loss,
 )
@@ -280,6 +281,7 @@ def bev_maps(dataset, cfg: NSactorConfig, max_maps: int = 4096, batch: int = 32)
     """Bird's-eye maps of the dataset's keyframe observations (the maps the tokenizer is trained on)."""
     prep = PrepareInputs(cfg)
     fine = cfg.branch_level == "fine"
+    bounds = torch.tensor(cfg.bounds, dtype=torch.float32)
     voxelizer = Voxelizer(cfg.voxelizer_config(1 if fine else 0))
     data = dataset.data
     n = min(len(data), max_maps)
@@ -287,20 +289,13 @@ def bev_maps(dataset, cfg: NSactorConfig, max_maps: int = 4096, batch: int = 32)
     maps = []
     for i in range(0, n, batch):
         rows = data[idx[i:i + batch]].clone()
-        # branch_level="fine": the fine cube around each row's label, as the network places it (without jitter)
-        boxes = fine_boxes(rows.get((K.ACTION, K.POSITION)).float(), cfg) if fine else None
+        boxes = None
+        if fine:  # the fine cube around each row's label, as the network places it in training (without jitter)
+            centre = coarse_voxel_centre(rows.get((K.ACTION, K.POSITION)), bounds[:3], bounds[3:], cfg.grid_size)
+            boxes = torch.cat([centre - cfg.fine.half_size, centre + cfg.fine.half_size], dim=-1)
         maps.append(birds_eye_view(voxelizer(*prep.point_cloud(rows), boxes_B6=boxes), cfg.map_size,
                                    features=cfg.voxel_features))
     return torch.cat(maps)
-
-
-def fine_boxes(position_B3: torch.Tensor, cfg: NSactorConfig) -> torch.Tensor:
-    """The fine cube ``[B, 6]`` around the coarse voxel of each position (``NSactorNet.fine_box`` without jitter)."""
-    b = torch.tensor(cfg.bounds, dtype=torch.float32)
-    lo, size = b[:3], (b[3:] - b[:3]) / cfg.grid_size
-    idx = torch.floor((position_B3 - lo) / size).clamp(0, cfg.grid_size - 1)
-    centre = lo + (idx + 0.5) * size
-    return torch.cat([centre - cfg.fine.half_size, centre + cfg.fine.half_size], dim=-1)
 
 
 def make_tokenizer(tok_cfg: DictConfig, cfg: NSactorConfig, dataset, out: Path, seed: int, progress: bool = True):

@@ -62,14 +62,7 @@ def pose_accuracy(env, n: int = 200, seed: int = 0) -> dict[str, float]:
 
 def time_call(fn, repeats: int, warmup: int = 2) -> float:
     """Median wall time of ``fn()`` in milliseconds."""
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append((time.perf_counter() - t0) * 1000.0)
-    return float(np.median(times))
+    return interleaved_ms({"fn": fn}, repeats, 1, warmup)["fn"]
 
 
 def interleaved_ms(fns: dict, rounds: int, calls: int = 1, warmup: int = 2) -> dict[str, float]:

@@ -31,8 +31,11 @@ HERE = Path(__file__).resolve().parent
 BUDGETS = ("steps", "time", "both")
 
 
-def run_dir(out: Path, method: str, seed: int, budget: str) -> Path:
-    return out / (f"{method}_seed{seed}" if budget == "steps" else f"{method}_time_seed{seed}")
+def run_dir(out: Path, method: str, seed: int, budget: str, reference: str) -> Path:
+    """The run of ``method`` and ``seed`` under ``budget``; the reference's equal-time run is its equal-steps run."""
+    if budget == "steps" or method == reference:
+        return out / f"{method}_seed{seed}"
+    return out / f"{method}_time_seed{seed}"
 
 
 def bc_config(overrides: list[str]) -> DictConfig:
@@ -69,7 +72,7 @@ def train_missing(cfg: DictConfig, out: Path, budget: str, steps: dict[str, int]
         for method in cfg.methods:
             if budget == "time" and method == cfg.methods[0]:
                 continue  # the reference's equal-time run is its equal-steps run
-            d = run_dir(out, method, int(seed), budget)
+            d = run_dir(out, method, int(seed), budget, cfg.methods[0])
             if (d / "run.json").exists() or not cfg.run_missing:
                 continue
             cmd = [sys.executable, str(HERE / "bc_multitask.py"), *list(cfg.overrides), f"model.predictor={method}",
@@ -85,8 +88,7 @@ def collect(cfg: DictConfig, out: Path, budget: str) -> tuple[list[dict], dict[s
     runs, episodes = [], {m: {} for m in cfg.methods}
     for seed in cfg.seeds:
         for method in cfg.methods:
-            ref = budget == "time" and method == cfg.methods[0]
-            d = run_dir(out, method, int(seed), "steps" if ref else budget)
+            d = run_dir(out, method, int(seed), budget, cfg.methods[0])
             if not (d / "run.json").exists():
                 continue
             runs.append(json.loads((d / "run.json").read_text()))
