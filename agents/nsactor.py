@@ -50,7 +50,7 @@ from nsactor.modules.condenser import CondenserConfig, DimensionCondenser, Dimen
 from nsactor.modules.conventions import NUM_ROTATION_BINS, ROTATION_RESOLUTION_DEG, SCENE_BOUNDS
 from nsactor.modules.feature_field import FeatureField, FeatureFieldConfig, gather_pixels, sample_rays
 from nsactor.modules.next_scale_transformer import NextScaleTransformer, NextScaleTransformerConfig
-from nsactor.modules.q_heads import QHeads, QHeadsConfig, flat_to_index, index_to_flat
+from nsactor.modules.q_heads import QHeads, QHeadsConfig, flat_to_index, global_max_pool, index_to_flat
 from nsactor.modules.unet3d import UNet3D, UNet3DConfig
 from nsactor.modules.voxelizer import Voxelizer, VoxelizerConfig
 from nsactor.modules.vqvae import MultiScaleVQVAE, VQVAEConfig
@@ -519,7 +519,7 @@ class NSactorNet(nn.Module):
                 extra = self.coarse_at_fine(coarse, box)  # after the voxels' channels: only these need gradients
             cond_fine = cond
             if cond is not None and cfg.fine.context:
-                cond_fine = cond + self.fine_context(field_.amax(dim=(2, 3, 4)))
+                cond_fine = cond + self.fine_context(global_max_pool(field_))
             v_fine = self.fine_encoder(fine_voxels, cond_fine, extra)
             if branch and cfg.branch_level == "fine":
                 v_ns, logits, targets = self.next_scale_refine(v_fine, fine_voxels, lang, cached=cached)

@@ -8,7 +8,8 @@ from nsactor.envs.geometry import (
     quat_to_discrete_euler,
     voxel_index_to_point,
 )
-from nsactor.modules.q_heads import QHeads, QHeadsConfig, flat_to_index, greedy_action, index_to_flat, local_features
+from nsactor.modules.q_heads import (QHeads, QHeadsConfig, flat_to_index, global_max_pool, greedy_action, index_to_flat,
+                                     local_features)
 
 
 def _heads(pool="local", levels=(8, 6), c=16, **kw):
@@ -138,3 +139,23 @@ def test_one_channel_conv_equals_the_convolution_it_replaces():
     g = torch.randn_like(ref)
     for a, c in zip(torch.autograd.grad(ref, (x, w, b), g), torch.autograd.grad(out, (x, w, b), g), strict=True):
         torch.testing.assert_close(c, a, atol=1e-4, rtol=1e-4)
+
+
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_global_max_pool_equals_amax_with_its_gradient(channels_last):
+    torch.manual_seed(0)
+    x = torch.randn(3, 5, 4, 6, 7)  # no ties: the gradient is the same one-hot as amax's
+    if channels_last:
+        x = x.contiguous(memory_format=torch.channels_last_3d)
+    a, b = x.clone().requires_grad_(), x.clone().requires_grad_()
+    g = torch.randn(3, 5)
+    out = global_max_pool(a)
+    assert torch.equal(out, b.amax(dim=(2, 3, 4)))
+    out.backward(g)
+    b.amax(dim=(2, 3, 4)).backward(g)
+    assert torch.equal(a.grad, b.grad)
+    # with ties the whole gradient goes to one of the tied voxels (amax splits it); the sum per channel is the same
+    t = torch.zeros(2, 3, 4, 4, 4, requires_grad=True)
+    global_max_pool(t).sum().backward()
+    assert torch.equal(t.grad.flatten(2).sum(-1), torch.ones(2, 3))
+    assert int((t.grad != 0).sum()) == 2 * 3
