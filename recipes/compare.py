@@ -5,6 +5,8 @@ and ``compare.json``.
     python recipes/compare.py seeds=[0,1,2]                    # equal steps (the default budget of bc_multitask)
     python recipes/compare.py seeds=[0,1,2] budget=both        # + equal wall time: the ablation gets the steps
                                                                #   that fit in NSactor's training time
+    python recipes/compare.py seeds=[0,1,2] budget=both time_ratio=runs  # the ratio of the equal-steps runs' own
+                                                               #   step times (runs made side by side)
     python recipes/compare.py seeds=[0,1,2] run_missing=false  # report the runs finished so far, train nothing
 
 Each run is ``recipes/bc_multitask.py`` in ``out/<method>_seed<k>`` (equal steps) or ``out/<method>_time_seed<k>``
@@ -46,13 +48,19 @@ def bc_config(overrides: list[str]) -> DictConfig:
 
 
 def time_ratio(cfg: DictConfig, out: Path, bc: DictConfig) -> dict:
-    """NSactor's step time over the ablation's: given (``time_ratio=R``), kept from an earlier call of this
-    comparison (``compare.json``, so a resumed comparison keeps its step counts), or measured now in alternating
-    rounds on the default batch (``agents.benchmarks.step_time_ratio``)."""
+    """NSactor's step time over the ablation's: given (``time_ratio=R``), from the finished equal-steps runs' own
+    training loops (``time_ratio=runs``), kept from an earlier call of this comparison (``compare.json``, so a resumed
+    comparison keeps its step counts), or measured now in alternating rounds on the default batch
+    (``agents.benchmarks.step_time_ratio``)."""
+    if cfg.time_ratio == "runs":
+        return ratio_from_runs(cfg, out)
     if cfg.time_ratio is not None:
-        ratio = float(cfg.time_ratio)
+        try:
+            ratio = float(cfg.time_ratio)
+        except (TypeError, ValueError):
+            ratio = float("nan")
         if not ratio > 0:
-            raise ValueError(f"time_ratio must be > 0, got {cfg.time_ratio!r}")
+            raise ValueError(f"time_ratio must be a number > 0, 'runs' or null, got {cfg.time_ratio!r}")
         return {"ratio": ratio, "source": "given"}
     previous = out / "compare.json"
     if previous.exists():
@@ -67,17 +75,45 @@ def time_ratio(cfg: DictConfig, out: Path, bc: DictConfig) -> dict:
     return step_time_ratio(int(bc.train.batch_size)) | {"source": "measured"}
 
 
+def ratio_from_runs(cfg: DictConfig, out: Path) -> dict:
+    """The reference's mean training-loop step time over each other method's (``timings.step_ms`` of the finished
+    equal-steps runs, mean over their seeds): equal wall time as those runs spent it, when they ran under the same
+    conditions (e.g. side by side, one thread each). Every method needs at least one finished equal-steps run."""
+    step_ms: dict[str, list[float]] = {m: [] for m in cfg.methods}
+    for seed in cfg.seeds:
+        for method in cfg.methods:
+            f = run_dir(out, method, int(seed), "steps", cfg.methods[0]) / "run.json"
+            if f.exists():
+                ms = json.loads(f.read_text()).get("timings", {}).get("step_ms")
+                if ms:
+                    step_ms[method].append(float(ms))
+    missing = [m for m, v in step_ms.items() if not v]
+    if missing:
+        raise ValueError(f"time_ratio=runs needs a finished equal-steps run (run.json with timings.step_ms) of every "
+                         f"method in {out}; none for {missing}")
+    mean = {m: float(np.mean(v)) for m, v in step_ms.items()}
+    ref = cfg.methods[0]
+    ratios = {m: mean[ref] / mean[m] for m in cfg.methods[1:]}
+    return {"ratio": ratios[cfg.methods[1]], "ratios": ratios, "step_ms": mean,
+            "runs": {m: len(v) for m, v in step_ms.items()}, "source": "runs"}
+
+
+def time_budget_steps(cfg: DictConfig, bc: DictConfig, ratio: dict) -> dict[str, int]:
+    """Steps per method at equal wall time: the reference keeps ``train.steps``, the others get it times their ratio."""
+    ratios = ratio.get("ratios", {})
+    return {m: int(bc.train.steps) if m == cfg.methods[0] else int(round(bc.train.steps * ratios.get(m, ratio["ratio"])))
+            for m in cfg.methods}
+
+
 def train_missing(cfg: DictConfig, out: Path, budget: str, steps: dict[str, int]) -> None:
     for seed in cfg.seeds:
         for method in cfg.methods:
-            if budget == "time" and method == cfg.methods[0]:
-                continue  # the reference's equal-time run is its equal-steps run
             d = run_dir(out, method, int(seed), budget, cfg.methods[0])
             if (d / "run.json").exists() or not cfg.run_missing:
                 continue
             cmd = [sys.executable, str(HERE / "bc_multitask.py"), *list(cfg.overrides), f"model.predictor={method}",
                    f"seed={seed}", f"out={d}", "resume=true"]
-            if budget == "time":
+            if budget == "time" and method != cfg.methods[0]:  # the reference's run is its equal-steps one
                 cmd.append(f"train.steps={steps[method]}")
             print("running:", " ".join(cmd[1:]), flush=True)
             subprocess.run(cmd, check=True)
@@ -128,14 +164,15 @@ def main(cfg: DictConfig) -> None:
                     "overrides": list(cfg.overrides), "budget": cfg.budget}
     budgets = ["steps", "time"] if cfg.budget == "both" else [cfg.budget]
     steps = {m: int(bc.train.steps) for m in cfg.methods}
-    if "time" in budgets:
-        ratio = time_ratio(cfg, out, bc)
-        steps = {m: int(bc.train.steps) if m == cfg.methods[0] else int(round(bc.train.steps * ratio["ratio"]))
-                 for m in cfg.methods}
-        report["equal_time"] = {"time_ratio": ratio, "steps": steps}
-        atomic_write_json(out / "compare.json", report)  # the ratio is kept before any run starts
     text = ""
     for budget in budgets:
+        if budget == "time":
+            if cfg.time_ratio == "runs":  # the reference's equal-steps runs come first: the ratio is theirs
+                train_missing(cfg, out, "steps", steps)
+            ratio = time_ratio(cfg, out, bc)
+            steps = time_budget_steps(cfg, bc, ratio)
+            report["equal_time"] = {"time_ratio": ratio, "steps": steps}
+            atomic_write_json(out / "compare.json", report)  # the ratio is kept before any equal-time run starts
         train_missing(cfg, out, budget, steps)
         runs, episodes = collect(cfg, out, budget)
         if not runs:

@@ -5,7 +5,9 @@ out: runs/compare
 overrides: []             # extra bc_multitask overrides applied to every run, e.g. ['train.steps=500']
 budget: steps             # steps: equal steps | time: equal wall time (the others get steps x time_ratio) | both
 time_ratio: null          # NSactor's step time / the ablation's; null: measured once in alternating rounds
-                          # (agents.benchmarks.step_time_ratio) and kept in compare.json for resumed calls
+                          # (agents.benchmarks.step_time_ratio) and kept in compare.json for resumed calls;
+                          # runs: the finished equal-steps runs' own timings.step_ms (mean over seeds; they are
+                          # trained first), for runs made under the same conditions, e.g. side by side
 run_missing: true         # false: train nothing, report the runs finished so far (paired seeds only)
 n_boot: 10000             # paired-bootstrap resamples over episodes for the difference's interval
 level: 0.95

@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 from omegaconf import OmegaConf
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -74,6 +75,30 @@ def test_missing_runs_are_launched_in_pairs_with_the_time_budget_steps(tmp_path,
                                                 ("model.predictor=none", "seed=1")]  # finished runs are reused
     launched.clear()
     compare.train_missing(cfg, tmp_path, "time", {"var": 10, "none": 15})
-    assert [c[-1] for c in launched] == ["train.steps=15", "train.steps=15"]  # only the ablation runs again
-    assert all(f"out={tmp_path / 'none_time_seed'}" in " ".join(c) for c in launched)
+    # the ablation runs again with the equal-time steps; the reference's unfinished run is its equal-steps one
+    assert [(c[1], c[2], c[-1]) for c in launched] == [
+        ("model.predictor=none", "seed=0", "train.steps=15"), ("model.predictor=var", "seed=1", "resume=true"),
+        ("model.predictor=none", "seed=1", "train.steps=15")]
+    assert [c[3] for c in launched] == [f"out={tmp_path / 'none_time_seed0'}", f"out={tmp_path / 'var_seed1'}",
+                                        f"out={tmp_path / 'none_time_seed1'}"]
     assert compare.bc_config(["train.steps=7", "+x=1"]).train.steps == 7
+
+
+def test_time_ratio_from_the_equal_steps_runs_own_step_times(tmp_path):
+    spec = importlib.util.spec_from_file_location("compare_recipe", ROOT / "recipes" / "compare.py")
+    compare = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(compare)
+    cfg = OmegaConf.create({"seeds": [0, 1], "methods": ["var", "none"], "time_ratio": "runs"})
+    for method, seed, ms in (("var", 0, 300.0), ("var", 1, 260.0), ("none", 0, 200.0)):
+        _fake_run(tmp_path / f"{method}_seed{seed}", method, seed, 10, {"turn_tap": [True]})
+        run = json.loads((tmp_path / f"{method}_seed{seed}" / "run.json").read_text())
+        (tmp_path / f"{method}_seed{seed}" / "run.json").write_text(json.dumps(run | {"timings": {"step_ms": ms}}))
+    ratio = compare.time_ratio(cfg, tmp_path, OmegaConf.create({}))
+    assert ratio["source"] == "runs" and ratio["ratio"] == 280.0 / 200.0 and ratio["runs"] == {"var": 2, "none": 1}
+    assert compare.time_budget_steps(cfg, OmegaConf.create({"train": {"steps": 1000}}), ratio) == {"var": 1000,
+                                                                                                    "none": 1400}
+    (tmp_path / "none_seed0" / "run.json").unlink()
+    with pytest.raises(ValueError, match=r"none for \['none'\]"):
+        compare.time_ratio(cfg, tmp_path, OmegaConf.create({}))
+    with pytest.raises(ValueError, match="'fast'"):
+        compare.time_ratio(OmegaConf.create({"time_ratio": "fast"}), tmp_path, OmegaConf.create({}))
