@@ -181,8 +181,8 @@ class DaggerConfig:
     start: float = 0.5  # the first round runs after this fraction of training; the others evenly after it
     ratio: float = 0.5  # fraction of every batch drawn from the DAgger rows (once there are some)
     seeds_per_task: int = 1000  # training scenes reserved for DAgger per task (indices from DAGGER_FIRST_INDEX)
-    tcp_m: float = 0.04  # plan tolerances (nsactor.envs.data.plan.PlanTolerance)
-    tcp_deg: float = 20.0
+    tcp_m: float = PlanTolerance.tcp_m  # plan tolerances (their defaults are PlanTolerance's)
+    tcp_deg: float = PlanTolerance.tcp_deg
     # off-plan states of tasks whose expert replans from the current state (Task.replan: slide) are relabelled with
     # the replanned expert's next keyframe; false: dropped, as for every other task (the default: relabelling did
     # not help at the probe's budget, docs/experiments.md P13-P16)

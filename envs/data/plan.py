@@ -45,7 +45,7 @@ class PlanTolerance:
     """How far a state may be from the plan's and still count as on plan (defaults: measured deviations of the
     executed keyframes are 0.7-2 cm, and the policy's next prediction 2-8 cm, ``docs/design.md`` section 9)."""
 
-    tcp_m: float = 0.03  # gripper position within this of the plan's pose
+    tcp_m: float = 0.04  # gripper position within this of the plan's pose (DAgger's and diagnose's one default)
     tcp_deg: float = 20.0  # gripper orientation
     object_m: float = 0.015  # free objects' positions
     object_deg: float = 15.0  # free objects' orientations

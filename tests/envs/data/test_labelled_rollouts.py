@@ -237,3 +237,16 @@ def test_bad_settings_are_refused_with_the_value_named(tmp_path):
         DaggerConfig(rounds=1, episodes_per_task=1, ratio=1.0)
     with pytest.raises(ValueError, match="replan_limit=-1"):
         DaggerConfig(rounds=1, episodes_per_task=1, replan_limit=-1)
+
+
+def test_dagger_and_diagnose_share_one_plan_tolerance():
+    """DAgger's on-plan rule (``train.dagger``), the recipes' YAML and ``diagnose.py`` (``PlanTolerance()``) agree."""
+    from omegaconf import OmegaConf
+
+    from nsactor.agents.training import DaggerConfig
+
+    recipes = Path(__file__).resolve().parents[3] / "recipes"
+    for name in ("bc_multitask.yaml", "probe.yaml"):
+        dagger = OmegaConf.load(recipes / name).train.dagger
+        assert (dagger.tcp_m, dagger.tcp_deg) == (PlanTolerance().tcp_m, PlanTolerance().tcp_deg), name
+    assert (DaggerConfig().tcp_m, DaggerConfig().tcp_deg) == (PlanTolerance().tcp_m, PlanTolerance().tcp_deg)
