@@ -30,8 +30,8 @@ from tensordict import TensorDict
 from torch.utils.flop_counter import FlopCounterMode
 
 from . import keys as A
-from .nsactor import NSactorConfig, NSactorLoss, count_parameters, make_actor, make_loss, make_optimizer
-from .training import language_encoder
+from .nsactor import NSactorConfig, count_parameters, make_actor, make_loss, make_optimizer
+from .training import language_encoder, train_step
 
 
 def observation_batch(batch_size: int, task: str = "phone_on_base", image_size: int = 128, nerf_views: int = 19,
@@ -72,18 +72,17 @@ def matmul_peak_gflops(n: int = 2048, repeats: int = 10) -> float:
 
 
 def _train_step_of(model_cfg: NSactorConfig, enc, teacher, batch):
-    """``(actor, loss, step)``: one loss forward + backward + LAMB step on ``batch`` per ``step()`` call."""
+    """``(actor, loss, step)``: per ``step()`` call, the recipes' own training step on ``batch``
+    (:func:`nsactor.agents.training.train_step`: loss forward, the divergence check, backward, LAMB step)."""
     a = make_actor(model_cfg, enc)
     lo = make_loss(a, teacher)
     o = make_optimizer(lo)
+    lr = o.param_groups[0]["lr"]
 
-    def train_step():
-        losses = lo(batch)
-        o.zero_grad()
-        NSactorLoss.total(losses).backward()
-        o.step()
+    def step():
+        train_step(lo, o, batch, lr)
 
-    return a, lo, train_step
+    return a, lo, step
 
 
 def step_time_ratio(batch_size: int = 8, rounds: int = 6, calls: int = 4, seed: int = 0) -> dict:
@@ -110,16 +109,16 @@ def model_suite(cfg, seed: int = 0) -> dict:
 
     # cpu preset: training step and inference, and the predictor=none ablation's step (the branch's share), timed
     # in alternating rounds so that the host's drift does not go into their difference
-    actor, loss, train_step = _train_step_of(NSactorConfig.cpu(), enc, teacher, batch)
+    actor, loss, nsactor_step = _train_step_of(NSactorConfig.cpu(), enc, teacher, batch)
     ablation, _, ablation_step = _train_step_of(NSactorConfig.cpu(predictor="none"), enc, teacher, batch)
     out["params"]["cpu"] = count_parameters(loss)
     out["params_trainable"]["cpu"] = count_parameters(loss, trainable_only=True)
-    ms = interleaved_ms({"var": train_step, "none": ablation_step}, rounds, calls)
+    ms = interleaved_ms({"var": nsactor_step, "none": ablation_step}, rounds, calls)
     out["train_step_ms"] = ms["var"]
     out["train_step_ms_predictor_none"] = ms["none"]
     out["branch_share_ms"] = out["train_step_ms"] - out["train_step_ms_predictor_none"]
     with FlopCounterMode(display=False) as counter:
-        train_step()
+        nsactor_step()
     flops = counter.get_total_flops()
     out["train_step_gflop"] = flops / 1e9
     out["gflops_achieved"] = flops / 1e9 / (out["train_step_ms"] / 1000)

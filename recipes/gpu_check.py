@@ -23,8 +23,8 @@ import hydra
 import psutil
 import torch
 from nsactor.agents.benchmarks import observation_batch
-from nsactor.agents.nsactor import NSactorConfig, NSactorLoss, count_parameters, make_actor, make_loss, make_optimizer
-from nsactor.agents.training import language_encoder
+from nsactor.agents.nsactor import NSactorConfig, count_parameters, make_actor, make_loss, make_optimizer
+from nsactor.agents.training import language_encoder, train_step
 from nsactor.envs.data.io import atomic_write_json
 from nsactor.modules.teachers import SemanticLabelTeacher
 from omegaconf import DictConfig
@@ -64,11 +64,7 @@ def run_preset(name: str, batch_size: int, cfg: DictConfig, device: torch.device
         _sync(device)
         t0 = time.perf_counter()
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bool(cfg.bf16)):
-            losses = loss(batch)
-            total = NSactorLoss.total(losses)
-        optimizer.zero_grad(set_to_none=True)
-        total.backward()
-        optimizer.step()
+            total, _ = train_step(loss, optimizer, batch, float(cfg.lr))  # the recipes' own step
         _sync(device)
         if i >= int(cfg.warmup):
             times.append((time.perf_counter() - t0) * 1000.0)
