@@ -14,6 +14,7 @@ differences are reported next to it for the reader to judge the spread between s
 from __future__ import annotations
 
 from collections import defaultdict
+from pathlib import Path
 
 import numpy as np
 
@@ -113,4 +114,56 @@ def difference_markdown(diff: dict, a: str, b: str, title: str) -> str:
     lines += [f"| {s} | {pct * d:+.1f} |" for s, d in diff["per_seed"].items()]
     lines += ["", "| task | difference (points, mean over seeds) |", "|---|---|"]
     lines += [f"| {t} | {pct * d:+.1f} |" for t, d in diff["per_task"].items()]
+    return "\n".join(lines) + "\n"
+
+
+# the training log's per-head accuracies (``NSactorLoss`` diagnostics, augmented teacher-forced batches) and the
+# branch's two signals, in the order the fit table shows them
+FIT_KEYS = ("acc_trans_1", "acc_trans_fine_1", "acc_trans_fine", "acc_rot_1", "acc_open", "acc_collide",
+            "acc_token", "vns_ratio")
+
+
+def training_fit(run_dir: str | Path, last: float = 0.1) -> dict[str, float]:
+    """Mean of each :data:`FIT_KEYS` scalar over the last ``last`` fraction of a run's logged steps (the CSV
+    logger's ``logs/train/scalars/train/<name>.csv``, rows ``step,value``); keys the run did not log are left out."""
+    if not 0 < last <= 1:
+        raise ValueError(f"last must be a fraction in (0, 1], got {last!r}")
+    folder = Path(run_dir) / "logs" / "train" / "scalars" / "train"
+    fit = {}
+    for name in FIT_KEYS:
+        f = folder / f"{name}.csv"
+        if not f.exists():
+            continue
+        rows = np.loadtxt(f, delimiter=",", ndmin=2)
+        if len(rows) == 0:
+            continue
+        rows = rows[rows[:, 0] > rows[-1, 0] * (1.0 - last)]
+        fit[name] = float(rows[:, 1].mean())
+    return fit
+
+
+def fit_summary(fits: dict[str, dict[int, dict[str, float]]]) -> dict[str, dict[str, dict]]:
+    """``{method: {key: {mean, std, seeds}}}`` over the seeds of ``{method: {seed: training_fit(...)}}``."""
+    out: dict[str, dict[str, dict]] = {}
+    for method, per_seed in fits.items():
+        out[method] = {}
+        for key in FIT_KEYS:
+            values = [f[key] for f in per_seed.values() if key in f]
+            if values:
+                out[method][key] = {"mean": float(np.mean(values)), "std": float(np.std(values)),
+                                    "seeds": len(values)}
+    return out
+
+
+def fit_markdown(summary: dict[str, dict[str, dict]], title: str, last: float = 0.1) -> str:
+    """The fit summary as a markdown table: one row per method, mean +- std over seeds."""
+    keys = [k for k in FIT_KEYS if any(k in per for per in summary.values())]
+    lines = [f"## {title}", "",
+             f"Training-log accuracies (augmented, teacher-forced batches), mean of the last {100 * last:.0f}% of the "
+             "logged steps, then mean +- std over seeds; `vns_ratio` is |v_ns| / |v| (the branch's refinement against "
+             "the volume it refines).", "",
+             "| method | " + " | ".join(keys) + " |", "|---|" + "---|" * len(keys)]
+    for method, per in summary.items():
+        cells = [f"{per[k]['mean']:.3f} +- {per[k]['std']:.3f}" if k in per else "-" for k in keys]
+        lines.append(f"| {method} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"

@@ -24,7 +24,8 @@ from pathlib import Path
 
 import hydra
 import numpy as np
-from nsactor.agents.comparison import difference_markdown, paired_difference, per_seed_success
+from nsactor.agents.comparison import (difference_markdown, fit_markdown, fit_summary, paired_difference,
+                                      per_seed_success, training_fit)
 from nsactor.agents.reporting import bar_chart, results_markdown
 from nsactor.envs.data.io import atomic_write_json
 from omegaconf import DictConfig, OmegaConf
@@ -119,9 +120,10 @@ def train_missing(cfg: DictConfig, out: Path, budget: str, steps: dict[str, int]
             subprocess.run(cmd, check=True)
 
 
-def collect(cfg: DictConfig, out: Path, budget: str) -> tuple[list[dict], dict[str, dict[int, list[dict]]]]:
-    """The finished runs and, per method and seed, their evaluation episodes."""
-    runs, episodes = [], {m: {} for m in cfg.methods}
+def collect(cfg: DictConfig, out: Path, budget: str) -> tuple[list[dict], dict[str, dict[int, list[dict]]], dict]:
+    """The finished runs, per method and seed their evaluation episodes, and per method and seed their training
+    fit (``agents.comparison.training_fit``, by the runs' method names)."""
+    runs, episodes, fits = [], {m: {} for m in cfg.methods}, {}
     for seed in cfg.seeds:
         for method in cfg.methods:
             d = run_dir(out, method, int(seed), budget, cfg.methods[0])
@@ -129,7 +131,10 @@ def collect(cfg: DictConfig, out: Path, budget: str) -> tuple[list[dict], dict[s
                 continue
             runs.append(json.loads((d / "run.json").read_text()))
             episodes[method][int(seed)] = json.loads((d / "eval.json").read_text())["episodes"]
-    return runs, episodes
+            fit = training_fit(d, float(cfg.fit_last))
+            if fit:  # keyed by the run's own method name, as the success tables are
+                fits.setdefault(runs[-1]["method"], {})[int(seed)] = fit
+    return runs, episodes, fits
 
 
 def summary(cfg: DictConfig, runs: list[dict], episodes: dict, label: str) -> tuple[dict, str]:
@@ -174,13 +179,16 @@ def main(cfg: DictConfig) -> None:
             report["equal_time"] = {"time_ratio": ratio, "steps": steps}
             atomic_write_json(out / "compare.json", report)  # the ratio is kept before any equal-time run starts
         train_missing(cfg, out, budget, steps)
-        runs, episodes = collect(cfg, out, budget)
+        runs, episodes, fits = collect(cfg, out, budget)
         if not runs:
             print(f"no finished runs for budget={budget} in {out}")
             continue
         label = "equal steps" if budget == "steps" else "equal wall time"
         section, diff_text = summary(cfg, runs, episodes, label)
         section["run_steps"] = {r["method"]: r["steps"] for r in runs}  # as the runs recorded them
+        if fits:
+            section["fit"] = fit_summary(fits)
+            diff_text += "\n" + fit_markdown(section["fit"], f"Training fit, {label}", float(cfg.fit_last))
         key = "equal_steps" if budget == "steps" else "equal_time"
         report[key] = report.get(key, {}) | section
         title = f"NSactor vs the predictor=none ablation, {label}"

@@ -9,6 +9,7 @@ time_ratio: null          # NSactor's step time / the ablation's; null: measured
                           # runs: the finished equal-steps runs' own timings.step_ms (mean over seeds; they are
                           # trained first), for runs made under the same conditions, e.g. side by side
 run_missing: true         # false: train nothing, report the runs finished so far (paired seeds only)
+fit_last: 0.1             # the training fit table: mean of each head's logged accuracy over this last fraction of steps
 n_boot: 10000             # paired-bootstrap resamples over episodes for the difference's interval
 level: 0.95
 

@@ -1,8 +1,11 @@
 """The paired comparison of two methods: episodes aligned per seed and task, the difference and its interval."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
-from nsactor.agents.comparison import difference_markdown, paired_difference, paired_strata, per_seed_success
+from nsactor.agents.comparison import (difference_markdown, fit_markdown, fit_summary, paired_difference,
+                                       paired_strata, per_seed_success, training_fit)
 
 
 def _episodes(successes: dict[str, list[bool]], eval_seed: int = 1000) -> list[dict]:
@@ -61,3 +64,22 @@ def test_per_seed_success_and_markdown():
     d = paired_difference({0: _episodes({"a": [True, True]})}, {0: _episodes({"a": [False, True]})}, n_boot=50)
     text = difference_markdown(d, "NSactor", "predictor=none", "Paired difference")
     assert "+50.0 points" in text and "| 0 | +50.0 |" in text
+
+
+def _log(run: Path, name: str, values: list[float]):
+    folder = run / "logs" / "train" / "scalars" / "train"
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / f"{name}.csv").write_text("".join(f"{25 * (i + 1)},{v}\n" for i, v in enumerate(values)))
+
+
+def test_training_fit_means_the_last_fraction_of_each_logged_head(tmp_path):
+    _log(tmp_path, "acc_rot_1", [0.0] * 90 + [0.5] * 10)  # steps 25 .. 2500: the last 10% are steps > 2250
+    _log(tmp_path, "vns_ratio", [0.01, 0.03])
+    fit = training_fit(tmp_path, last=0.1)
+    assert fit == pytest.approx({"acc_rot_1": 0.5, "vns_ratio": 0.03})  # heads it did not log are left out
+    assert training_fit(tmp_path, last=1.0)["acc_rot_1"] == pytest.approx(0.05)
+    summary = fit_summary({"NSactor": {0: {"acc_rot_1": 0.5}, 1: {"acc_rot_1": 0.7}}})
+    assert summary["NSactor"]["acc_rot_1"] == pytest.approx({"mean": 0.6, "std": 0.1, "seeds": 2})
+    assert "| NSactor | 0.600 +- 0.100 |" in fit_markdown(summary, "fit")
+    with pytest.raises(ValueError, match="last must be a fraction in \\(0, 1\\], got 0"):
+        training_fit(tmp_path, last=0)

@@ -37,6 +37,9 @@ def test_report_of_finished_runs_pairs_seeds_and_writes_compare_json(tmp_path):
     _fake_run(tmp_path / "var_seed0", "var", 0, 10, {t: good for t in TASKS})
     _fake_run(tmp_path / "none_seed0", "none", 0, 10, {t: bad for t in TASKS})
     _fake_run(tmp_path / "var_seed1", "var", 1, 10, {t: good for t in TASKS})  # its ablation run is not done
+    logs = tmp_path / "var_seed0" / "logs" / "train" / "scalars" / "train"
+    logs.mkdir(parents=True)
+    (logs / "acc_rot_1.csv").write_text("25,0.2\n50,0.8\n")  # the last 10% of 50 steps: step 50
     _compare(f"out={tmp_path}", "seeds=[0,1]", "run_missing=false", "n_boot=300")
     report = json.loads((tmp_path / "compare.json").read_text())
     assert report["seeds"] == [0, 1] and report["success"]["NSactor"]["0"] == {t: 0.75 for t in TASKS}
@@ -46,6 +49,8 @@ def test_report_of_finished_runs_pairs_seeds_and_writes_compare_json(tmp_path):
     assert report["equal_steps"]["difference"]["none"]["per_seed"] == {"0": 0.5}
     text = (tmp_path / "results.md").read_text()
     assert "Paired difference, equal steps" in text and "+50.0 points" in text
+    assert report["equal_steps"]["fit"] == {"NSactor": {"acc_rot_1": {"mean": 0.8, "std": 0.0, "seeds": 1}}}
+    assert "Training fit, equal steps" in text and "| NSactor | 0.800 +- 0.000 |" in text
     assert (tmp_path / "success_per_task_steps.png").exists()
 
 
