@@ -79,19 +79,20 @@ def time_ratio(cfg: DictConfig, out: Path, bc: DictConfig) -> dict:
 def ratio_from_runs(cfg: DictConfig, out: Path) -> dict:
     """The reference's mean training-loop step time over each other method's (``timings.step_ms`` of the finished
     equal-steps runs, mean over their seeds): equal wall time as those runs spent it, when they ran under the same
-    conditions (e.g. side by side, one thread each). Every method needs at least one finished equal-steps run."""
+    conditions (e.g. side by side, one thread each). Every method needs at least one finished equal-steps run.
+    ``bc_multitask`` writes its timings into ``eval.json`` (``run.json`` holds the results)."""
     step_ms: dict[str, list[float]] = {m: [] for m in cfg.methods}
     for seed in cfg.seeds:
         for method in cfg.methods:
-            f = run_dir(out, method, int(seed), "steps", cfg.methods[0]) / "run.json"
-            if f.exists():
-                ms = json.loads(f.read_text()).get("timings", {}).get("step_ms")
+            d = run_dir(out, method, int(seed), "steps", cfg.methods[0])
+            if (d / "run.json").exists() and (d / "eval.json").exists():
+                ms = json.loads((d / "eval.json").read_text()).get("timings", {}).get("step_ms")
                 if ms:
                     step_ms[method].append(float(ms))
     missing = [m for m, v in step_ms.items() if not v]
     if missing:
-        raise ValueError(f"time_ratio=runs needs a finished equal-steps run (run.json with timings.step_ms) of every "
-                         f"method in {out}; none for {missing}")
+        raise ValueError(f"time_ratio=runs needs a finished equal-steps run (run.json, and eval.json with "
+                         f"timings.step_ms) of every method in {out}; none for {missing}")
     mean = {m: float(np.mean(v)) for m, v in step_ms.items()}
     ref = cfg.methods[0]
     ratios = {m: mean[ref] / mean[m] for m in cfg.methods[1:]}

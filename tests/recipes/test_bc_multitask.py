@@ -70,6 +70,7 @@ def test_smoke_full_pipeline_with_reports_and_rerun(tmp_path, data_dir):
         r = ev["tasks"][t]
         assert set(r) == {"success_rate", "episodes", "mean_keyframes"} and r["episodes"] == 1
     assert ev["episodes_per_second"] > 0 and 0 <= ev["mean_success"] <= 1
+    assert ev["timings"]["step_ms"] > 0  # compare.py time_ratio=runs reads it here
     assert len(ev["generalization"]) == 4  # Table III variants
     md = (out / "results.md").read_text()
     assert "Table I" in md and "Table II" in md and "Table III" in md and "2 demos per task" in md

@@ -96,8 +96,9 @@ def test_time_ratio_from_the_equal_steps_runs_own_step_times(tmp_path):
     cfg = OmegaConf.create({"seeds": [0, 1], "methods": ["var", "none"], "time_ratio": "runs"})
     for method, seed, ms in (("var", 0, 300.0), ("var", 1, 260.0), ("none", 0, 200.0)):
         _fake_run(tmp_path / f"{method}_seed{seed}", method, seed, 10, {"turn_tap": [True]})
-        run = json.loads((tmp_path / f"{method}_seed{seed}" / "run.json").read_text())
-        (tmp_path / f"{method}_seed{seed}" / "run.json").write_text(json.dumps(run | {"timings": {"step_ms": ms}}))
+        # where bc_multitask writes them (a smoke test below checks that it does)
+        ev = json.loads((tmp_path / f"{method}_seed{seed}" / "eval.json").read_text())
+        (tmp_path / f"{method}_seed{seed}" / "eval.json").write_text(json.dumps(ev | {"timings": {"step_ms": ms}}))
     ratio = compare.time_ratio(cfg, tmp_path, OmegaConf.create({}))
     assert ratio["source"] == "runs" and ratio["ratio"] == 280.0 / 200.0 and ratio["runs"] == {"var": 2, "none": 1}
     assert compare.time_budget_steps(cfg, OmegaConf.create({"train": {"steps": 1000}}), ratio) == {"var": 1000,
