@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .reporting import read_csv_logger
+
 EpisodeKey = tuple[str, int, int]  # (task, index, scene seed)
 
 
@@ -124,21 +126,17 @@ FIT_KEYS = ("acc_trans_1", "acc_trans_fine_1", "acc_trans_fine", "acc_rot_1", "a
 
 
 def training_fit(run_dir: str | Path, last: float = 0.1) -> dict[str, float]:
-    """Mean of each :data:`FIT_KEYS` scalar over the last ``last`` fraction of a run's logged steps (the CSV
-    logger's ``logs/train/scalars/train/<name>.csv``, rows ``step,value``); keys the run did not log are left out."""
+    """Mean of each :data:`FIT_KEYS` scalar over the last ``last`` fraction of a run's logged steps (its CSV logger's
+    ``logs``, read by :func:`nsactor.agents.reporting.read_csv_logger`); keys the run did not log are left out."""
     if not 0 < last <= 1:
         raise ValueError(f"last must be a fraction in (0, 1], got {last!r}")
-    folder = Path(run_dir) / "logs" / "train" / "scalars" / "train"
+    series = read_csv_logger(Path(run_dir) / "logs")
     fit = {}
     for name in FIT_KEYS:
-        f = folder / f"{name}.csv"
-        if not f.exists():
-            continue
-        rows = np.loadtxt(f, delimiter=",", ndmin=2)
-        if len(rows) == 0:
-            continue
-        rows = rows[rows[:, 0] > rows[-1, 0] * (1.0 - last)]
-        fit[name] = float(rows[:, 1].mean())
+        rows = series.get(f"train/{name}")
+        if rows:
+            end = rows[-1][0] * (1.0 - last)
+            fit[name] = float(np.mean([v for step, v in rows if step > end]))
     return fit
 
 
