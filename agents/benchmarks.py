@@ -9,6 +9,9 @@
   measured in the same run;
 - the ``paper`` preset: one no-grad forward at batch 1 on the CPU (time and resident-memory increase).
 
+``model.overrides`` (nested like ``bc_multitask``'s) applies to both ``cpu`` models, so a branch variant (e.g. the
+condensed map's size) is timed as the recipes build it; ``cpu_config`` in the report says which was timed.
+
 The batch is built from a real rendered observation of a registered task (front RGB-D 128x128 and 19
 neural-field views), replicated, so voxel occupancy and ray hits are realistic.
 """
@@ -99,6 +102,18 @@ def step_time_ratio(batch_size: int = 8, rounds: int = 6, calls: int = 4, seed: 
             "threads": torch.get_num_threads(), "rounds": int(rounds), "calls": int(calls)}
 
 
+def cpu_variant(predictor: str, overrides=None) -> NSactorConfig:
+    """The ``cpu`` preset with ``predictor`` and the recipes' nested ``model.overrides`` (e.g. a smaller condensed
+    map: ``{"map_size": 8, "vqvae": {"image_size": 8, "patch_nums": [1, 2, 4]}, "transformer": {...}}``), so a
+    variant is timed exactly as ``bc_multitask`` / ``probe.py`` would build it."""
+    from omegaconf import OmegaConf
+
+    from .training import model_config
+
+    group = OmegaConf.create({"preset": "cpu", "predictor": predictor, "overrides": overrides or {}})
+    return model_config(group, NSactorConfig.cpu().cameras)
+
+
 def model_suite(cfg, seed: int = 0) -> dict:
     torch.manual_seed(seed)
     out: dict = {"params": {}, "params_trainable": {}}
@@ -109,8 +124,8 @@ def model_suite(cfg, seed: int = 0) -> dict:
 
     # cpu preset: training step and inference, and the predictor=none ablation's step (the branch's share), timed
     # in alternating rounds so that the host's drift does not go into their difference
-    actor, loss, nsactor_step = _train_step_of(NSactorConfig.cpu(), enc, teacher, batch)
-    ablation, _, ablation_step = _train_step_of(NSactorConfig.cpu(predictor="none"), enc, teacher, batch)
+    actor, loss, nsactor_step = _train_step_of(cpu_variant("var", cfg.get("overrides")), enc, teacher, batch)
+    ablation, _, ablation_step = _train_step_of(cpu_variant("none", cfg.get("overrides")), enc, teacher, batch)
     out["params"]["cpu"] = count_parameters(loss)
     out["params_trainable"]["cpu"] = count_parameters(loss, trainable_only=True)
     ms = interleaved_ms({"var": nsactor_step, "none": ablation_step}, rounds, calls)
@@ -142,6 +157,8 @@ def model_suite(cfg, seed: int = 0) -> dict:
     actor.net.use_kv_cache = actor.cfg.kv_cache
     out["infer_ms_kv"], out["infer_ms_nokv"], out["infer_ms_predictor_none"] = ms["kv"], ms["nokv"], ms["none"]
     out["batch_size"] = int(cfg.batch_size)
+    out["cpu_config"] = {"map_size": actor.cfg.map_size, "patch_nums": list(actor.cfg.vqvae.patch_nums),
+                         "transformer_depth": actor.cfg.transformer.depth}
 
     # paper preset: build, count, one no-grad forward at batch 1
     proc = psutil.Process(os.getpid())

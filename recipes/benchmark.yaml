@@ -13,6 +13,8 @@ model:
   batch_size: 8         # the default training batch of bc_multitask
   repeats: 10           # alternating rounds (2 training steps / 4 inferences per model each); medians
   paper_forward: true  # one no-grad paper-preset forward at batch 1 on the CPU (tens of seconds, several GB)
+  overrides: {}         # nested cpu-preset overrides as in bc_multitask's model.overrides (both NSactor and the
+                        # ablation), e.g. +model.overrides.map_size=8 (with the tokenizer's and transformer's scales)
 rlbench:                # the RLBench data path: collect -> export (5 cameras) -> import
   src: null             # an existing RLBench folder: import it only
   tasks: [slide_block_to_color_target, phone_on_base]
