@@ -170,6 +170,8 @@ def birds_eye_view(voxels_B10DDD: torch.Tensor, map_size: int, features: str = "
     colour = rgb.gather(-1, idx).squeeze(-1)  # [B, 3, X, Y]
     colour = colour * 2.0 - 1.0 if features == "peract" else colour
     bev = torch.where((top > 0)[:, None], colour, torch.full_like(colour, -1.0))
-    if bev.shape[-1] != map_size:
+    if bev.shape[-1] < map_size:  # each column's colour repeated over its cells
         bev = F.interpolate(bev, size=(map_size, map_size), mode="nearest")
+    elif bev.shape[-1] > map_size:  # a map coarser than the grid averages its columns (nearest would drop them)
+        bev = F.interpolate(bev, size=(map_size, map_size), mode="area")
     return bev

@@ -59,3 +59,21 @@ def test_bad_shapes_and_config():
         CondenserConfig(hidden_channels=30, norm_groups=8)
     with pytest.raises(ValueError, match="map_size"):
         CondenserConfig(map_size=0)
+
+
+def test_birds_eye_view_keeps_every_column_on_a_coarser_map():
+    from nsactor.modules.condenser import birds_eye_view
+    from nsactor.modules.voxelizer import OCCUPANCY_CHANNEL, RGB_CHANNELS
+
+    vox = torch.zeros(1, 10, 16, 16, 16)
+    vox[:, OCCUPANCY_CHANNEL, 3, 5, 2] = 1.0  # one occupied voxel, in an odd column that subsampling would skip
+    vox[:, RGB_CHANNELS, 3, 5, 2] = 0.5
+    full = birds_eye_view(vox, 16, features="local")
+    assert full[0, :, 3, 5].tolist() == [0.5] * 3 and (full[0, :, 0, 0] == -1).all()
+    half = birds_eye_view(vox, 8, features="local")
+    assert half.shape == (1, 3, 8, 8)
+    # the 2x2 block of cell (1, 2) holds the voxel's column and three empty ones
+    assert torch.allclose(half[0, :, 1, 2], torch.full((3,), (0.5 - 3.0) / 4))
+    assert (half[0, :, 0, 0] == -1).all()
+    double = birds_eye_view(vox, 32, features="local")
+    assert (double[0, :, 6:8, 10:12] == 0.5).all()
