@@ -29,12 +29,13 @@ from nsactor.envs.benchmarks import interleaved_ms
 from nsactor.envs.geometry import quat_to_discrete_euler
 from nsactor.envs.keys import EPISODE_ID, INSTRUCTION_ID, IS_KEYFRAME, NERF_VALID, ROT_BINS
 from nsactor.modules.teachers import SemanticLabelTeacher
+from omegaconf import OmegaConf
 from tensordict import TensorDict
 from torch.utils.flop_counter import FlopCounterMode
 
 from . import keys as A
 from .nsactor import NSactorConfig, count_parameters, make_actor, make_loss, make_optimizer
-from .training import language_encoder, train_step
+from .training import language_encoder, model_config, train_step
 
 
 def observation_batch(batch_size: int, task: str = "phone_on_base", image_size: int = 128, nerf_views: int = 19,
@@ -74,6 +75,14 @@ def matmul_peak_gflops(n: int = 2048, repeats: int = 10) -> float:
     return 2 * n**3 * repeats / (time.perf_counter() - t0) / 1e9
 
 
+def cpu_variant(predictor: str, overrides=None) -> NSactorConfig:
+    """The ``cpu`` preset with ``predictor`` and the recipes' nested ``model.overrides`` (e.g. a smaller condensed
+    map: ``{"map_size": 8, "vqvae": {"image_size": 8, "patch_nums": [1, 2, 4]}, "transformer": {...}}``), so a
+    variant is timed exactly as ``bc_multitask`` / ``probe.py`` would build it."""
+    group = OmegaConf.create({"preset": "cpu", "predictor": predictor, "overrides": overrides or {}})
+    return model_config(group, NSactorConfig.cpu().cameras)
+
+
 def _train_step_of(model_cfg: NSactorConfig, enc, teacher, batch):
     """``(actor, loss, step)``: per ``step()`` call, the recipes' own training step on ``batch``
     (:func:`nsactor.agents.training.train_step`: loss forward, the divergence check, backward, LAMB step)."""
@@ -96,22 +105,10 @@ def step_time_ratio(batch_size: int = 8, rounds: int = 6, calls: int = 4, seed: 
     enc = language_encoder()
     batch, labels = observation_batch(int(batch_size), nerf_views=0, seed=seed)
     teacher = SemanticLabelTeacher(labels, enc)
-    steps = {p: _train_step_of(NSactorConfig.cpu(predictor=p), enc, teacher, batch)[2] for p in ("var", "none")}
+    steps = {p: _train_step_of(cpu_variant(p), enc, teacher, batch)[2] for p in ("var", "none")}
     ms = interleaved_ms(steps, rounds, calls)
     return {"ms": ms, "ratio": ms["var"] / ms["none"], "batch_size": int(batch_size),
             "threads": torch.get_num_threads(), "rounds": int(rounds), "calls": int(calls)}
-
-
-def cpu_variant(predictor: str, overrides=None) -> NSactorConfig:
-    """The ``cpu`` preset with ``predictor`` and the recipes' nested ``model.overrides`` (e.g. a smaller condensed
-    map: ``{"map_size": 8, "vqvae": {"image_size": 8, "patch_nums": [1, 2, 4]}, "transformer": {...}}``), so a
-    variant is timed exactly as ``bc_multitask`` / ``probe.py`` would build it."""
-    from omegaconf import OmegaConf
-
-    from .training import model_config
-
-    group = OmegaConf.create({"preset": "cpu", "predictor": predictor, "overrides": overrides or {}})
-    return model_config(group, NSactorConfig.cpu().cameras)
 
 
 def model_suite(cfg, seed: int = 0) -> dict:
@@ -124,8 +121,9 @@ def model_suite(cfg, seed: int = 0) -> dict:
 
     # cpu preset: training step and inference, and the predictor=none ablation's step (the branch's share), timed
     # in alternating rounds so that the host's drift does not go into their difference
-    actor, loss, nsactor_step = _train_step_of(cpu_variant("var", cfg.get("overrides")), enc, teacher, batch)
-    ablation, _, ablation_step = _train_step_of(cpu_variant("none", cfg.get("overrides")), enc, teacher, batch)
+    overrides = cfg.get("overrides")
+    actor, loss, nsactor_step = _train_step_of(cpu_variant("var", overrides), enc, teacher, batch)
+    ablation, _, ablation_step = _train_step_of(cpu_variant("none", overrides), enc, teacher, batch)
     out["params"]["cpu"] = count_parameters(loss)
     out["params_trainable"]["cpu"] = count_parameters(loss, trainable_only=True)
     ms = interleaved_ms({"var": nsactor_step, "none": ablation_step}, rounds, calls)

@@ -1,6 +1,11 @@
 """The step-time ratio compare.py's equal-wall-time budget uses: both models' real training steps, interleaved."""
 
-from nsactor.agents.benchmarks import step_time_ratio
+import pytest
+import torch
+from nsactor.agents import keys as A
+from nsactor.agents.benchmarks import _train_step_of, cpu_variant, observation_batch, step_time_ratio
+from nsactor.agents.training import language_encoder
+from nsactor.modules.teachers import SemanticLabelTeacher
 
 
 def test_step_time_ratio_times_both_models():
@@ -10,13 +15,6 @@ def test_step_time_ratio_times_both_models():
 
 
 def test_cpu_variant_applies_nested_overrides_and_trains():
-    import pytest
-    import torch
-    from nsactor.agents import keys as A
-    from nsactor.agents.benchmarks import _train_step_of, cpu_variant, observation_batch
-    from nsactor.agents.training import language_encoder
-    from nsactor.modules.teachers import SemanticLabelTeacher
-
     small = {"map_size": 8, "vqvae": {"image_size": 8, "patch_nums": [1, 2, 4]},
              "transformer": {"patch_nums": [1, 2, 4]}}
     cfg = cpu_variant("var", small)
