@@ -277,7 +277,8 @@ def main(cfg: DictConfig) -> None:
            "seed": int(cfg.seed), "final": {t: r["success_rate"] for t, r in res["tasks"].items()},
            "history": metrics["history"],
            "generalization": {t: r["success_rate"] for t, r in (gen or {"tasks": {}})["tasks"].items()},
-           "demos_per_task": int(cfg.demos_per_task), "steps": int(cfg.train.steps), "dagger": metrics["dagger"],
+           "demos_per_task": int(cfg.demos_per_task), "steps": step,  # the steps run (train.minutes may stop early)
+           "steps_limit": int(cfg.train.steps), "minutes": cfg.train.get("minutes"), "dagger": metrics["dagger"],
            "data": settings | {"perturb": OmegaConf.to_container(cfg.data.get("perturb") or {}, resolve=True)},
            "episodes_per_task": int(cfg.eval.episodes_per_task),
            "generalization_episodes": int(cfg.eval.generalization_episodes), "tokenizer": tok_info}

@@ -160,3 +160,16 @@ def test_loading_never_unpickles_arbitrary_objects(tmp_path):
     torch.save({"format_version": 1, "payload": _Evil()}, path)
     with pytest.raises(CheckpointError, match="evil.pt"):
         load_checkpoint(path)
+
+
+def test_a_wall_clock_budget_stops_early_and_the_report_states_the_steps_run(tmp_path, data_dir):
+    out = tmp_path / "run"
+    _run([TASKS, *SMALL, f"data.dir={data_dir}", f"out={out}", "train.steps=100000", "train.minutes=0.01",
+          "train.checkpoint_every=1000", "train.eval_every=0", "eval.episodes_per_task=0"])
+    run = json.loads((out / "run.json").read_text())
+    timings = json.loads((out / "eval.json").read_text())["timings"]
+    # 0.6 s of training: far fewer than the step limit, and the tables say how many ran, not the limit
+    assert 1 <= run["steps"] == timings["steps"] < 100000 and run["steps_limit"] == 100000
+    assert run["minutes"] == pytest.approx(0.01)
+    text = (out / "results.md").read_text()
+    assert f"{run['steps']} training steps" in text and "100000 training steps" not in text
