@@ -24,8 +24,14 @@ from pathlib import Path
 
 import hydra
 import numpy as np
-from nsactor.agents.comparison import (difference_markdown, fit_markdown, fit_summary, paired_difference,
-                                      per_seed_success, training_fit)
+from nsactor.agents.comparison import (
+    difference_markdown,
+    fit_markdown,
+    fit_summary,
+    paired_difference,
+    per_seed_success,
+    training_fit,
+)
 from nsactor.agents.reporting import bar_chart, results_markdown
 from nsactor.envs.data.io import atomic_write_json
 from omegaconf import DictConfig, OmegaConf
@@ -103,8 +109,8 @@ def ratio_from_runs(cfg: DictConfig, out: Path) -> dict:
 def time_budget_steps(cfg: DictConfig, bc: DictConfig, ratio: dict) -> dict[str, int]:
     """Steps per method at equal wall time: the reference keeps ``train.steps``, the others get it times their ratio."""
     ratios = ratio.get("ratios", {})
-    return {m: int(bc.train.steps) if m == cfg.methods[0] else int(round(bc.train.steps * ratios.get(m, ratio["ratio"])))
-            for m in cfg.methods}
+    steps = int(bc.train.steps)
+    return {m: steps if m == cfg.methods[0] else int(round(steps * ratios.get(m, ratio["ratio"]))) for m in cfg.methods}
 
 
 def train_missing(cfg: DictConfig, out: Path, budget: str, steps: dict[str, int]) -> None:

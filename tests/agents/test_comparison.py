@@ -4,8 +4,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from nsactor.agents.comparison import (difference_markdown, fit_markdown, fit_summary, paired_difference,
-                                       paired_strata, per_seed_success, training_fit)
+from nsactor.agents.comparison import (
+    difference_markdown,
+    fit_markdown,
+    fit_summary,
+    paired_difference,
+    paired_strata,
+    per_seed_success,
+    training_fit,
+)
 
 
 def _episodes(successes: dict[str, list[bool]], eval_seed: int = 1000) -> list[dict]:

@@ -8,8 +8,15 @@ from nsactor.envs.geometry import (
     quat_to_discrete_euler,
     voxel_index_to_point,
 )
-from nsactor.modules.q_heads import (QHeads, QHeadsConfig, flat_to_index, global_max_pool, greedy_action, index_to_flat,
-                                     local_features)
+from nsactor.modules.q_heads import (
+    QHeads,
+    QHeadsConfig,
+    flat_to_index,
+    global_max_pool,
+    greedy_action,
+    index_to_flat,
+    local_features,
+)
 
 
 def _heads(pool="local", levels=(8, 6), c=16, **kw):

@@ -241,9 +241,8 @@ def test_bad_settings_are_refused_with_the_value_named(tmp_path):
 
 def test_dagger_and_diagnose_share_one_plan_tolerance():
     """DAgger's on-plan rule (``train.dagger``), the recipes' YAML and ``diagnose.py`` (``PlanTolerance()``) agree."""
-    from omegaconf import OmegaConf
-
     from nsactor.agents.training import DaggerConfig
+    from omegaconf import OmegaConf
 
     recipes = Path(__file__).resolve().parents[3] / "recipes"
     for name in ("bc_multitask.yaml", "probe.yaml"):
