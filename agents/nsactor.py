@@ -50,7 +50,15 @@ from nsactor.modules.condenser import CondenserConfig, DimensionCondenser, Dimen
 from nsactor.modules.conventions import NUM_ROTATION_BINS, ROTATION_RESOLUTION_DEG, SCENE_BOUNDS
 from nsactor.modules.feature_field import FeatureField, FeatureFieldConfig, gather_pixels, sample_rays
 from nsactor.modules.next_scale_transformer import NextScaleTransformer, NextScaleTransformerConfig
-from nsactor.modules.q_heads import QHeads, QHeadsConfig, flat_to_index, global_max_pool, index_to_flat
+from nsactor.modules.q_heads import (
+    TRANSLATION_DECODES,
+    QHeads,
+    QHeadsConfig,
+    decode_translation,
+    flat_to_index,
+    global_max_pool,
+    index_to_flat,
+)
 from nsactor.modules.unet3d import UNet3D, UNet3DConfig
 from nsactor.modules.voxelizer import Voxelizer, VoxelizerConfig
 from nsactor.modules.vqvae import MultiScaleVQVAE, VQVAEConfig
@@ -143,6 +151,10 @@ class NSactorConfig:
         token_mode: ``"soft"`` (the expected code embedding under the softmax) or ``"hard"`` (the argmax code, as VAR
             decodes at inference, with a straight-through gradient into the softmax).
         lambda_token: weight of the auxiliary VAR cross-entropy.
+        translation_decode: how the policy reads a position from the last translation level's Q volume:
+            ``"argmax"`` (the best voxel's centre, PerAct; the default, so checkpoints saved before the field existed
+            decode as they were evaluated) or ``"local_mean"`` (the softmax-weighted mean of the voxel centres of the
+            3x3x3 window around it: sub-voxel positions; a decoding choice only, training is unchanged).
         trans_label_sigma, rot_label_sigma: standard deviation (voxels / bins) of Gaussian-smoothed targets for the
             translation and rotation cross-entropies (RVT-style heatmap targets); 0 keeps PerAct's one-hot targets.
         cameras: policy cameras fused into the point cloud (GNFactor/NSactor: front only).
@@ -171,6 +183,7 @@ class NSactorConfig:
     kv_cache: bool = True
     lambda_token: float = 0.1
     trans_label_sigma: float = 0.0  # voxels; 0 = PerAct's one-hot translation target
+    translation_decode: str = "argmax"
     rot_label_sigma: float = 0.0  # bins; 0 = one-hot rotation targets
     cameras: tuple[str, ...] = ("front",)
     bounds: tuple[float, ...] = SCENE_BOUNDS
@@ -193,6 +206,9 @@ class NSactorConfig:
             raise ValueError(f"transformer.cond_dim ({t.cond_dim}) must equal lang_dim ({self.lang_dim})")
         if self.token_mode not in TOKEN_MODES:
             raise ValueError(f"token_mode must be one of {TOKEN_MODES}, got {self.token_mode!r}")
+        if self.translation_decode not in TRANSLATION_DECODES:
+            raise ValueError(f"translation_decode must be one of {TRANSLATION_DECODES}, "
+                             f"got {self.translation_decode!r}")
         if self.token_temperature <= 0:
             raise ValueError(f"token_temperature must be > 0, got {self.token_temperature}")
         if not isinstance(self.cond_dim, int) or self.cond_dim < 0:
@@ -543,7 +559,8 @@ class NSactorNet(nn.Module):
 # ======================================================================================
 class GreedyAction(TensorDictModuleBase):
     """Argmax of each Q-function -> a keyframe action for the env (paper eq. (5)); the position is the centre of the
-    last translation level's best voxel."""
+    last translation level's best voxel (``translation_decode="argmax"``) or the Q-weighted mean of the voxel centres
+    around it (``"local_mean"``, :func:`nsactor.modules.q_heads.decode_translation`)."""
 
     def __init__(self, cfg: NSactorConfig):
         super().__init__()
@@ -555,10 +572,8 @@ class GreedyAction(TensorDictModuleBase):
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         q = td.get(A.Q_TRANS_FINE if self.fine else A.Q_TRANS)
-        B, D = q.shape[0], q.shape[-1]
-        box = td.get(A.FINE_BOX) if self.fine else self._bounds.expand(B, 6)
-        idx = flat_to_index(q.reshape(B, -1).argmax(-1), D)
-        pos = box[:, :3] + (idx.float() + 0.5) * (box[:, 3:] - box[:, :3]) / D
+        box = td.get(A.FINE_BOX) if self.fine else self._bounds.expand(q.shape[0], 6)
+        pos = decode_translation(q, box, self.cfg.translation_decode)
         bins = td.get(A.Q_ROT).argmax(-1)
         quat = torch.from_numpy(discrete_euler_to_quat(bins.cpu().numpy(), ROTATION_RESOLUTION_DEG)).float()
         td.set((K.ACTION, K.POSITION), pos)

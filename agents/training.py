@@ -372,10 +372,16 @@ def load_training_checkpoint(path) -> dict:
     return data
 
 
-def load_policy(checkpoint: str | bytes, record_visuals: bool = False) -> NSactorActor:
-    """An eval-mode actor from a training checkpoint, a path or the file's bytes (used inside evaluation workers)."""
+def load_policy(checkpoint: str | bytes, record_visuals: bool = False,
+                translation_decode: str | None = None) -> NSactorActor:
+    """An eval-mode actor from a training checkpoint, a path or the file's bytes (used inside evaluation workers).
+
+    ``translation_decode`` (``"argmax"`` / ``"local_mean"``) overrides the checkpoint's decoding of the translation
+    volume (a decoding choice; the weights are the same)."""
     data = load_training_checkpoint(checkpoint)
     cfg = NSactorConfig.from_dict(data["model_config"])
+    if translation_decode is not None:
+        cfg = replace(cfg, translation_decode=str(translation_decode))
     actor = make_actor(cfg, language_encoder(), record_visuals=record_visuals)
     prefix = "actor."
     state = {k[len(prefix):]: v for k, v in data["loss_state"].items() if k.startswith(prefix)}

@@ -134,6 +134,39 @@ def index_to_flat(index_B3: torch.Tensor, d: int) -> torch.Tensor:
     return (index_B3[..., 0] * d + index_B3[..., 1]) * d + index_B3[..., 2]
 
 
+TRANSLATION_DECODES = ("argmax", "local_mean")
+
+
+def decode_translation(q_BXYZ: torch.Tensor, box_B6: torch.Tensor, mode: str = "argmax") -> torch.Tensor:
+    """World position ``[B, 3]`` from a translation Q volume over the box ``(x0, y0, z0, x1, y1, z1)``.
+
+    ``"argmax"``: the centre of the best voxel (PerAct). ``"local_mean"``: the mean of the voxel centres of the
+    3x3x3 window around the best voxel, weighted by the softmax of their Q values (cells outside the grid get no
+    weight). The window keeps the best voxel's mode (a second peak elsewhere cannot pull the position away) and reads
+    the sub-voxel position from the volume's local shape: a label near a voxel face trains both voxels, and the
+    mean lands between them instead of a whole voxel off (put_money_in_safe released one 2 cm voxel low on every
+    failed training scene, ``docs/experiments.md`` section 6)."""
+    if mode not in TRANSLATION_DECODES:
+        raise ValueError(f"translation decode must be one of {TRANSLATION_DECODES}, got {mode!r}")
+    B, D = q_BXYZ.shape[0], q_BXYZ.shape[-1]
+    if q_BXYZ.shape[1:] != (D, D, D) or box_B6.shape != (B, 6):
+        raise ValueError(f"expected q [B, D, D, D] and box [B, 6], got {tuple(q_BXYZ.shape)} and {tuple(box_B6.shape)}")
+    index_B3 = flat_to_index(q_BXYZ.reshape(B, -1).argmax(-1), D)
+    if mode == "argmax":
+        cell_B3 = index_B3.float()
+    else:
+        r = torch.arange(-1, 2, device=q_BXYZ.device)
+        offsets_W3 = torch.stack(torch.meshgrid(r, r, r, indexing="ij"), dim=-1).reshape(-1, 3)
+        cells_BW3 = index_B3[:, None, :] + offsets_W3[None]
+        inside_BW = ((cells_BW3 >= 0) & (cells_BW3 < D)).all(-1)
+        cells_BW3 = cells_BW3.clamp(0, D - 1)
+        q_BW = q_BXYZ[torch.arange(B, device=q_BXYZ.device)[:, None], cells_BW3[..., 0], cells_BW3[..., 1],
+                      cells_BW3[..., 2]]
+        w_BW = q_BW.float().masked_fill(~inside_BW, float("-inf")).softmax(-1)
+        cell_B3 = (w_BW[..., None] * cells_BW3.float()).sum(1)
+    return box_B6[:, :3] + (cell_B3 + 0.5) * (box_B6[:, 3:] - box_B6[:, :3]) / D
+
+
 def local_features(field_BCDHW: torch.Tensor, index_B: torch.Tensor) -> torch.Tensor:
     """Mean feature ``[B, C]`` over the 3x3x3 neighbourhood of voxel ``index_B`` (flat) inside the grid.
 

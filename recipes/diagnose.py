@@ -62,6 +62,10 @@ def _rot_err(a_q: torch.Tensor, b_q: torch.Tensor) -> float:
     return float(d.max())
 
 
+def _cm_xyz(d_m: torch.Tensor) -> list[float]:
+    return [round(100.0 * float(v), 2) for v in d_m]
+
+
 def _why_off(state, ref, tol: PlanTolerance) -> str | None:
     if on_plan(state, ref, tol):
         return None
@@ -103,6 +107,9 @@ def diagnose_episode(policy, env, ds, ep, cfg: DictConfig) -> dict:
                 "gripper_dist_cm": float(100 * (obs[K.EE_POSE][:3] - rec[K.EE_POSE][:3].float()).norm()),
                 "trans_err_recorded_cm": float(100 * (rec_act[K.POSITION] - label[K.POSITION]).norm()),
                 "trans_err_closed_cm": float(100 * (act[K.POSITION] - label[K.POSITION]).norm()),
+                # per world axis (z: heights, e.g. a shelf's): which direction the miss has
+                "trans_err_recorded_xyz_cm": _cm_xyz(rec_act[K.POSITION] - label[K.POSITION]),
+                "trans_err_closed_xyz_cm": _cm_xyz(act[K.POSITION] - label[K.POSITION]),
                 "rot_err_recorded_deg": _rot_err(rec_act[K.QUATERNION], label[K.QUATERNION]),
                 "rot_err_closed_deg": _rot_err(act[K.QUATERNION], label[K.QUATERNION]),
                 "gripper_closed_ok": bool(int(act[K.GRIPPER_OPEN]) == int(label[K.GRIPPER_OPEN])),

@@ -33,7 +33,8 @@ def main(cfg: DictConfig) -> None:
     else:
         if not Path(cfg.checkpoint).exists():
             raise FileNotFoundError(f"checkpoint {cfg.checkpoint!r} does not exist")
-        factory = functools.partial(load_policy, policy_source(cfg.checkpoint, cfg.engine), hook is not None)
+        factory = functools.partial(load_policy, policy_source(cfg.checkpoint, cfg.engine), hook is not None,
+                                    cfg.get("translation_decode"))
     if cfg.oracle:  # diagnostic: these action fields come from the expert, the rest from the policy
         factory = functools.partial(oracle_mix_factory, factory, tuple(cfg.oracle))
     ecfg = EvalConfig(tasks=resolve_tasks(cfg.tasks), episodes_per_task=int(cfg.episodes_per_task),
@@ -42,7 +43,8 @@ def main(cfg: DictConfig) -> None:
                       engine=str(cfg.engine), ray_address=cfg.ray.address,
                       env_kwargs=dict(cameras=tuple(cfg.cameras), image_size=int(cfg.image_size), nerf_views=0))
     res = evaluate_policy(factory, ecfg, episode_hook=hook)
-    report = {"checkpoint": str(cfg.checkpoint), "oracle": list(cfg.oracle), **res}
+    report = {"checkpoint": str(cfg.checkpoint), "oracle": list(cfg.oracle),
+              "translation_decode": cfg.get("translation_decode"), **res}
     atomic_write_json(out / "eval.json", report)
     width = max(len(t) for t in res["tasks"])
     for t, r in res["tasks"].items():

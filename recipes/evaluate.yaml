@@ -10,6 +10,7 @@ episode_timeout: 600  # s; a worker stuck longer on one episode is restarted and
 cameras: [front]
 image_size: 128
 oracle: []            # diagnostic: action fields taken from the expert, e.g. [quaternion,gripper_open]
+translation_decode: null  # null: the checkpoint's; argmax (best voxel's centre) | local_mean (Q-weighted 3x3x3 mean)
 rerun: "off"          # off | save | spawn | serve
 progress: true
 engine: local         # local worker processes | ray (Ray actors; same per-episode outcomes)

@@ -163,6 +163,34 @@ def test_greedy_action_round_trips_the_labels(demos, encoder):
     assert torch.equal(act[K.IGNORE_COLLISIONS], batch[K.ACTION, K.IGNORE_COLLISIONS])
 
 
+def test_local_mean_decoding_reads_the_label_between_voxel_centres(demos, encoder):
+    """A fine Q volume peaked smoothly at the label (off the voxel centres): ``local_mean`` lands nearer the label than
+    the best voxel's centre; the field validates, round-trips through the checkpoint dict and defaults to argmax."""
+    batch, _ = _batch(demos, encoder, n=8)
+    cfg = NSactorConfig.cpu(translation_decode="local_mean")
+    assert NSactorConfig.from_dict(cfg.to_dict()).translation_decode == "local_mean"
+    legacy = cfg.to_dict()
+    del legacy["translation_decode"]  # a checkpoint saved before the field existed decodes as it was evaluated
+    assert NSactorConfig.from_dict(legacy).translation_decode == "argmax"
+    with pytest.raises(ValueError, match="translation_decode must be one of"):
+        NSactorConfig.cpu(translation_decode="softargmax")
+    d, h = cfg.fine.grid_size, cfg.fine.half_size
+    pos = batch[K.ACTION, K.POSITION]
+    box = torch.cat([pos - h + 0.0012, pos + h + 0.0012], -1)  # the label 0.44 voxels off a centre on each axis
+    cell = (pos - box[:, :3]) / (2 * h) * d - 0.5  # the label in voxel units
+    grid = torch.arange(d, dtype=torch.float32)
+    sq = sum(((grid - cell[:, i, None]) ** 2).reshape(-1, *[d if j == i else 1 for j in range(3)]) for i in range(3))
+    q = TensorDict({
+        A.Q_TRANS: torch.zeros(8, cfg.grid_size, cfg.grid_size, cfg.grid_size), A.Q_TRANS_FINE: -sq / (2 * 0.6**2),
+        A.FINE_BOX: box, A.Q_ROT: torch.zeros(8, 3, 72), A.Q_OPEN: torch.zeros(8, 2), A.Q_COLLIDE: torch.zeros(8, 2),
+    }, batch_size=[8])
+    err = {mode: (GreedyAction(NSactorConfig.cpu(translation_decode=mode))(q.clone())[K.ACTION, K.POSITION] - pos)
+           .norm(dim=-1) for mode in ("argmax", "local_mean")}
+    voxel = 2 * h / d
+    assert (err["argmax"] > 0.7 * voxel).all()  # sqrt(3) x 0.44 = 0.76 voxels from the best voxel's centre
+    assert (err["local_mean"] < 0.5 * err["argmax"]).all()
+
+
 def test_fine_cube_follows_the_label_in_training_and_the_argmax_at_inference(demos, encoder):
     batch, ds = _batch(demos, encoder, n=4)
     cfg, actor, loss = _agent(encoder, ds)

@@ -11,6 +11,7 @@ from nsactor.envs.geometry import (
 from nsactor.modules.q_heads import (
     QHeads,
     QHeadsConfig,
+    decode_translation,
     flat_to_index,
     global_max_pool,
     greedy_action,
@@ -113,6 +114,35 @@ def test_greedy_action_non_cubic_unravel():
     assert voxel.tolist() == [[2, 1, 3]]
 
 
+def test_translation_decode_argmax_is_the_voxel_centre_and_local_mean_reads_between_voxels():
+    d = 8
+    box = torch.tensor([[0.0, 0.0, 0.0, 0.16, 0.16, 0.16]]).repeat(3, 1)  # 2 cm voxels
+    q = torch.full((3, d, d, d), -30.0)
+    q[0, 2, 3, 4] = 5.0  # one peak
+    q[1, 2, 3, 4] = q[1, 2, 3, 5] = 5.0  # two equal neighbours along z: the label between them
+    q[2, 2, 3, 4] = 5.0  # a peak, a neighbour below it at a third of its weight, and a second mode far away
+    q[2, 2, 3, 3] = 5.0 - np.log(3.0)
+    q[2, 7, 7, 7] = 4.9
+    centre = torch.tensor([2.5, 3.5, 4.5]) * 0.02
+    for b in range(3):
+        torch.testing.assert_close(decode_translation(q[b:b + 1], box[b:b + 1], "argmax")[0], centre)
+    mean = decode_translation(q, box, "local_mean")
+    torch.testing.assert_close(mean[0], centre, atol=1e-6, rtol=0)
+    torch.testing.assert_close(mean[1], centre + torch.tensor([0.0, 0.0, 0.01]), atol=1e-6, rtol=0)
+    # weights 3 : 1 between z index 4 and 3 (the far peak is outside the window): z = 4.5 - 0.25 voxels
+    torch.testing.assert_close(mean[2], centre - torch.tensor([0.0, 0.0, 0.005]), atol=1e-6, rtol=0)
+
+
+def test_translation_decode_local_mean_ignores_cells_outside_the_grid():
+    d = 4
+    box = torch.tensor([[-1.0, -1.0, -1.0, 1.0, 1.0, 1.0]])
+    q = torch.zeros(1, d, d, d)  # flat: every cell of the window weighs the same
+    q[0, 0, 0, 0] = 1e-3  # the argmax at a corner: only the 2x2x2 cells inside the grid count
+    pos = decode_translation(q, box, "local_mean")
+    # the mean of indices {0, 1} per axis is ~0.5, not 0 (which clamped copies of the corner would give)
+    torch.testing.assert_close(pos[0], torch.full((3,), -1.0 + 1.0 * 0.5), atol=1e-3, rtol=0)
+
+
 def test_bad_inputs():
     heads = _heads()
     good = _fields(b=1)
@@ -126,6 +156,10 @@ def test_bad_inputs():
         heads.actions(good, torch.zeros(1, dtype=torch.long), torch.zeros(1, 12), torch.zeros(2, 4))
     with pytest.raises(ValueError, match="pool"):
         QHeadsConfig(pool="mean")
+    with pytest.raises(ValueError, match="translation decode must be one of .*'median'"):
+        decode_translation(torch.zeros(1, 4, 4, 4), torch.zeros(1, 6), "median")
+    with pytest.raises(ValueError, match=r"expected q \[B, D, D, D\]"):
+        decode_translation(torch.zeros(1, 4, 4, 5), torch.zeros(1, 6))
     with pytest.raises(ValueError, match="grid_sizes"):
         QHeadsConfig(grid_sizes=(1,))
 
