@@ -238,9 +238,9 @@ class NSactorConfig:
     def cpu(cls, **overrides) -> NSactorConfig:
         """Sized for a 2-core CPU (``docs/experiments.md`` measures every choice): a coarse-to-fine translation
         cascade of two 16^3 levels (6.25 cm coarse voxels; a 0.32 m fine cube of 2 cm voxels around the coarse
-        choice), C = 16, FiLM-conditioned encoders, heads reading the fine features at the chosen voxel and the
-        gripper's current rotation, a 16x16 condensed map with a 4-scale tokenizer (85 tokens), and the rendering
-        loss off (``field.lambda_recon = 0``)."""
+        choice), C = 16, FiLM-conditioned encoders, heads reading the fine features at the chosen voxel, both levels
+        average-pooled to 4^3 cells and the gripper's current rotation, a 16x16 condensed map with a 4-scale
+        tokenizer (85 tokens), and the rendering loss off (``field.lambda_recon = 0``)."""
         # the bird's-eye map has the coarse grid's 16x16 cells (a 32x32 map cost 34 ms more per step, measured)
         vq = VQVAEConfig(vocab_size=256, z_channels=16, ch=16, ch_mult=(1, 2), num_res_blocks=1,
                          patch_nums=(1, 2, 4, 8), image_size=16, norm_groups=8, using_sa=False, using_mid_sa=True)
@@ -254,8 +254,11 @@ class NSactorConfig:
                                      n_depth_guided=4, lambda_recon=0.0)
         base = cls(grid_size=16, feature_channels=16, unet_channels=(8, 16, 32, 64), voxel_features="local",
                    cond_dim=128, fine=FineLevelConfig(grid_size=16, half_size=0.16, jitter=0.04), map_size=16,
-                   vqvae=vq, transformer=tr, heads=QHeadsConfig(hidden=256, trans_hidden=16, pool="local",
-                                                                 current_rotation=True),
+                   vqvae=vq, transformer=tr,
+                   # spatial_pool=4: where things lie (the targets around slide's block, the shelf) reaches the
+                   # rotation heads; 30.4% against 22.5 +- 1.3% for the ten-task default (docs/experiments.md D5)
+                   heads=QHeadsConfig(hidden=256, trans_hidden=16, pool="local", spatial_pool=4,
+                                      current_rotation=True),
                    condenser_hidden=32, condenser_reduced=2, field=fld, kv_cache=False)
         return replace(base, **overrides)
 

@@ -8,8 +8,9 @@ is the checkpoint's own, from its run config, or ``data_dir``), the policy runs 
 every keyframe step ``k`` it is also run on the demo's *recorded* observation ``k``, and the two are compared:
 
 - the observations: mean absolute RGB difference (of 255), mean depth difference (cm), gripper distance (cm);
-- the predictions against the demo's label ``k``: translation error (cm) and worst-axis rotation error (deg) on the
-  recorded and on the closed-loop observation, gripper and collision agreement;
+- the predictions against the demo's label ``k``: translation error (cm, and per world axis: a shelf's height shows in
+  z) and worst-axis rotation error (deg) on the recorded and on the closed-loop observation, gripper and collision
+  agreement;
 - the closed-loop state against the expert's plan (``nsactor.envs.data.plan``): on plan or not, and which
   criterion failed first (gripper far from the plan's pose, an object moved, the gripper command).
 

@@ -64,6 +64,15 @@ def test_smoke_full_pipeline_with_reports_and_rerun(tmp_path, data_dir):
     assert set(report["tasks"]["phone_on_base"]) >= {"success", "off_plan", "trans_err_recorded_cm",
                                                      "trans_err_closed_cm"}
     assert (tmp_path / "diag" / "diagnose.png").stat().st_size > 1000
+    assert len(first["trans_err_closed_xyz_cm"]) == 3
+    # a checkpoint decodes as saved (argmax) unless evaluate.py's translation_decode overrides it
+    from nsactor.agents.training import load_policy
+
+    final = str(out / "checkpoints" / "final.pt")
+    assert load_policy(final).module[1].cfg.translation_decode == "argmax"
+    assert load_policy(final, translation_decode="local_mean").module[1].cfg.translation_decode == "local_mean"
+    with pytest.raises(ValueError, match="translation_decode must be one of"):
+        load_policy(final, translation_decode="mean")
     ev = json.loads((out / "eval.json").read_text())
     assert {"checkpoint", "seed", "tasks", "mean_success", "episodes_per_second"} <= set(ev)
     for t in ("phone_on_base", "slide_block_to_color_target"):
