@@ -256,7 +256,8 @@ class NSactorConfig:
                    cond_dim=128, fine=FineLevelConfig(grid_size=16, half_size=0.16, jitter=0.04), map_size=16,
                    vqvae=vq, transformer=tr,
                    # spatial_pool=4: where things lie (the targets around slide's block, the shelf) reaches the
-                   # rotation heads; 30.4% against 22.5 +- 1.3% for the ten-task default (docs/experiments.md D5)
+                   # rotation heads; the ten-task default 30.4% (one training seed) against 22.5 +- 1.3% (three)
+                   # without it (docs/experiments.md D5)
                    heads=QHeadsConfig(hidden=256, trans_hidden=16, pool="local", spatial_pool=4,
                                       current_rotation=True),
                    condenser_hidden=32, condenser_reduced=2, field=fld, kv_cache=False)
