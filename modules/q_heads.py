@@ -134,6 +134,16 @@ def index_to_flat(index_B3: torch.Tensor, d: int) -> torch.Tensor:
     return (index_B3[..., 0] * d + index_B3[..., 1]) * d + index_B3[..., 2]
 
 
+def neighbourhood(index_B3: torch.Tensor, d: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The 27 cells of the 3x3x3 window around each ``(ix, iy, iz)`` of a ``d^3`` grid: their indices ``[B, 27, 3]``
+    clamped into the grid, and ``inside [B, 27]`` (False for the cells the clamp moved)."""
+    r = torch.arange(-1, 2, device=index_B3.device)
+    offsets_K3 = torch.stack(torch.meshgrid(r, r, r, indexing="ij"), dim=-1).reshape(27, 3)
+    cells_BK3 = index_B3[:, None, :] + offsets_K3[None]
+    inside_BK = ((cells_BK3 >= 0) & (cells_BK3 < d)).all(-1)
+    return cells_BK3.clamp(0, d - 1), inside_BK
+
+
 TRANSLATION_DECODES = ("argmax", "local_mean")
 
 
@@ -155,11 +165,7 @@ def decode_translation(q_BXYZ: torch.Tensor, box_B6: torch.Tensor, mode: str = "
     if mode == "argmax":
         cell_B3 = index_B3.float()
     else:
-        r = torch.arange(-1, 2, device=q_BXYZ.device)
-        offsets_W3 = torch.stack(torch.meshgrid(r, r, r, indexing="ij"), dim=-1).reshape(-1, 3)
-        cells_BW3 = index_B3[:, None, :] + offsets_W3[None]
-        inside_BW = ((cells_BW3 >= 0) & (cells_BW3 < D)).all(-1)
-        cells_BW3 = cells_BW3.clamp(0, D - 1)
+        cells_BW3, inside_BW = neighbourhood(index_B3, D)
         q_BW = q_BXYZ[torch.arange(B, device=q_BXYZ.device)[:, None], cells_BW3[..., 0], cells_BW3[..., 1],
                       cells_BW3[..., 2]]
         w_BW = q_BW.float().masked_fill(~inside_BW, float("-inf")).softmax(-1)
@@ -173,11 +179,8 @@ def local_features(field_BCDHW: torch.Tensor, index_B: torch.Tensor) -> torch.Te
     Gathers the 27 neighbours only (an ``avg_pool3d`` of the whole volume to read one voxel cost 15 ms of a
     150 ms training step, measured)."""
     B, C, D = field_BCDHW.shape[0], field_BCDHW.shape[1], field_BCDHW.shape[-1]
-    dev = field_BCDHW.device
-    offsets = torch.stack(torch.meshgrid(*[torch.arange(-1, 2, device=dev)] * 3, indexing="ij"), -1).reshape(27, 3)
-    nbr_BK3 = flat_to_index(index_B.long(), D)[:, None, :] + offsets[None]
-    inside_BK = ((nbr_BK3 >= 0) & (nbr_BK3 < D)).all(-1)
-    flat_BK = index_to_flat(nbr_BK3.clamp(0, D - 1), D)
+    nbr_BK3, inside_BK = neighbourhood(flat_to_index(index_B.long(), D), D)
+    flat_BK = index_to_flat(nbr_BK3, D)
     x_BNC = field_BCDHW.movedim(1, -1).reshape(B, -1, C)  # a view for channels-last memory
     feats_BKC = torch.gather(x_BNC, 1, flat_BK[..., None].expand(-1, -1, C))
     w_BK1 = inside_BK.float()[..., None]
