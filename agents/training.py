@@ -81,6 +81,11 @@ def perturb_config(data_cfg: DictConfig) -> PerturbConfig:
     return PerturbConfig(**{k: float(v) for k, v in dict(p).items()})
 
 
+def variations_per_scene(data_cfg: DictConfig) -> int:
+    """``data.variations_per_scene`` (variation-paired demos; absent: 1, every demo its own scene)."""
+    return int(data_cfg.get("variations_per_scene", 1) or 1)
+
+
 def dataset_dir(data_cfg: DictConfig, tasks: list[str], demos_per_task: int, seed: int,
                 settings: dict | None = None) -> Path:
     """Where the demos of this data config live (``data.dir`` or a folder named after the config)."""
@@ -92,6 +97,8 @@ def dataset_dir(data_cfg: DictConfig, tasks: list[str], demos_per_task: int, see
     perturb = perturb_config(data_cfg)
     if perturb.active:  # clean demos keep the folder names they had before DART existed
         key["perturb"] = [perturb.translation_m, perturb.rotation_deg, perturb.probability]
+    if variations_per_scene(data_cfg) > 1:  # and unpaired ones those from before variation pairing
+        key["variations_per_scene"] = variations_per_scene(data_cfg)
     key = json.dumps(key, sort_keys=True, default=list)
     return Path(data_cfg.root) / f"demos_{hashlib.sha1(key.encode()).hexdigest()[:10]}"
 
@@ -103,6 +110,7 @@ def collection_config(data_cfg: DictConfig, tasks: list[str], demos_per_task: in
         seed=seed, cameras=tuple(data_cfg.cameras), image_size=int(data_cfg.image_size),
         nerf_views=int(settings["nerf_views"]), nerf_image_size=int(data_cfg.nerf_image_size),
         augment_every=int(settings["augment_every"]), progress=progress, perturb=perturb_config(data_cfg),
+        variations_per_scene=variations_per_scene(data_cfg),
         engine=str(data_cfg.get("engine", "local")), ray_address=ray_address)
 
 

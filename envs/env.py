@@ -90,6 +90,10 @@ class PandaKeyframeEnv(EnvBase):
             keyframe executes is also observed (policy cameras, proprio, TCP pose) and returned in the step output
             under ``("augment", ...)`` with ``augment_slots`` fixed slots and a ``valid`` mask (PerAct: every 10th).
         augment_slots: slots per step for those frames (extra frames are subsampled evenly).
+        variations_per_scene: place a seed's scene only where the expert's plans of this many variations (the
+            seed's own and the next ones) are all feasible, so that ``reset_scene(seed, variation_offset=k)`` for
+            ``k`` below it gives one layout under different instructions (variation-paired demos; 1: RLBench's rule,
+            the episode's own plan only).
     """
 
     def __init__(
@@ -108,6 +112,7 @@ class PandaKeyframeEnv(EnvBase):
         seed: int | None = None,
         augment_every: int = 0,
         augment_slots: int = 4,
+        variations_per_scene: int = 1,
         task_id: int = 0,
         device: str | torch.device = "cpu",
     ):
@@ -131,6 +136,11 @@ class PandaKeyframeEnv(EnvBase):
         self.nerf_semantics = bool(nerf_semantics)
         self.max_keyframes = int(max_keyframes)
         self.fixed_variation = variation
+        if int(variations_per_scene) != variations_per_scene or variations_per_scene < 1:
+            raise ValueError(f"variations_per_scene must be an int >= 1, got {variations_per_scene!r}")
+        # a scene is placed only where the plans of this many variations (the seed's own and the next) are all
+        # feasible, so that every variation_offset below it gives the same layout (variation-paired demos)
+        self.variations_per_scene = int(variations_per_scene)
         self.instruction_index = int(instruction_index)
         self.augment_every = int(augment_every)
         self.augment_slots = int(augment_slots)
@@ -298,15 +308,35 @@ class PandaKeyframeEnv(EnvBase):
             seed = s if s >= 0 else None
         if seed is None:
             seed = int(self._rng.integers(2**62))
-        self.reset_scene(seed)
+        offset = kwargs.get("variation_offset", 0)
+        if tensordict is not None and K.VARIATION_OFFSET in tensordict.keys():
+            offset = int(tensordict[K.VARIATION_OFFSET].reshape(-1)[0])
+        self.reset_scene(seed, variation_offset=offset)
         return self._observe(reward=None, done=False, success=False)
 
-    def reset_scene(self, seed: int, variation: int | None = None) -> None:
-        """Place the task for episode ``seed`` (deterministic: the same seed always gives the same scene)."""
+    def scene_variation(self, seed: int) -> int:
+        """The variation episode ``seed`` draws (the first number of its generator, as ``reset_scene`` draws it)."""
+        return self.task.sample_variation(np.random.default_rng(int(seed)))
+
+    def reset_scene(self, seed: int, variation: int | None = None, variation_offset: int = 0) -> None:
+        """Place the task for episode ``seed`` (deterministic: the same seed always gives the same scene).
+
+        ``variation`` forces a variation (the layout then differs from the seed's own, as the variation is not drawn);
+        ``variation_offset`` keeps the seed's layout and takes the variation ``offset`` after the seed's own (mod the
+        task's count): the same scene under another instruction (variation-paired demos, ``data.variations_per_scene``).
+        """
+        if int(variation_offset) != variation_offset or variation_offset < 0:
+            raise ValueError(f"variation_offset must be an int >= 0, got {variation_offset!r}")
+        if variation_offset and (variation is not None or self.fixed_variation is not None):
+            raise ValueError(f"variation_offset ({variation_offset}) needs the seed's own variation; this env has a "
+                             f"forced variation ({variation if variation is not None else self.fixed_variation})")
         self.episode_seed = int(seed)
         rng = np.random.default_rng(self.episode_seed)
         var = variation if variation is not None else self.fixed_variation
         self.variation = int(var) if var is not None else self.task.sample_variation(rng)
+        own = self.variation if var is None else None  # the seed's own variation (None: a forced one)
+        if variation_offset:
+            self.variation = (self.variation + int(variation_offset)) % self.task.num_variations
         self.task._check_variation(self.variation)
         self.task.variation = self.variation
         sim = self.sim
@@ -325,7 +355,7 @@ class PandaKeyframeEnv(EnvBase):
                 for j in range(m.njnt) if int(m.jnt_type[j]) in _SCALAR_JOINTS
             }
             self.expert_plan = self.task.expert_keyframes(sim)
-            if self._feasible(self.expert_plan):
+            if self._feasible(self.expert_plan) and self._paired_feasible(own):
                 break
         self.instruction = self.task.instructions(self.variation)[self.instruction_index]
         self.keyframe_index = 0
@@ -347,6 +377,23 @@ class PandaKeyframeEnv(EnvBase):
             d.eq_active[eq] = 0
         self.sim.gripper_open_cmd = 1
         mujoco.mj_forward(m, d)
+
+    def _paired_feasible(self, own: int | None) -> bool:
+        """With ``variations_per_scene`` > 1 (and the seed's own variation): the plans of the variations ``own`` ..
+        ``own + m - 1`` are all feasible in the placed scene (the episode's own plan is checked by the caller)."""
+        m = min(self.variations_per_scene, self.task.num_variations)
+        if own is None or m == 1:
+            return True
+        try:
+            for k in range(m):
+                v = (own + k) % self.task.num_variations
+                if v != self.variation:
+                    self.task.variation = v
+                    if not self._feasible(self.task.expert_keyframes(self.sim)):
+                        return False
+            return True
+        finally:
+            self.task.variation = self.variation
 
     def _feasible(self, plan: list[Keyframe]) -> bool:
         """RLBench rejects placements whose waypoints fail IK or path planning with collisions ignored.

@@ -37,6 +37,8 @@ KEYFRAME_INDEX = "keyframe_index"  # int64 [1], keyframes executed so far in thi
 EPISODE_SEED = "episode_seed"  # int64 [1]; the seed that generated this episode's scene. Put it in a reset
                                # tensordict to reproduce a scene (fixed evaluation episodes), else it is drawn
                                # from the env's generator (``env.set_seed``)
+VARIATION_OFFSET = "variation_offset"  # int64 [1], reset input only: the seed's own variation + this (mod the
+                                       # task's count), same layout (variation-paired demos)
 
 # Privileged expert information: the next expert keyframe from simulator state, so a scripted
 # expert can run as a TorchRL policy (:class:`nsactor.envs.experts.ExpertPolicy`).

@@ -24,6 +24,9 @@ data:                         # -> nsactor.agents.training.make_dataset
     translation_m: 0.0        #   the clean labels; Gaussian std per axis (m), 0 = clean demos
     rotation_deg: 0.0         #   std of the rotation angle (deg)
     probability: 1.0          #   chance that a perturbable keyframe is perturbed
+  variations_per_scene: 1     # variation-paired demos: each scene recorded under this many of its task's variations
+                              # (its own and the next; at most the task's count), so only the instruction tells the
+                              # target; demos_per_task counts demos (10 at 2: 5 scenes x 2); 1 = one per scene
   engine: local               # local | ray (collection workers as Ray actors, at ray.address)
 
 tokenizer:                    # -> nsactor.agents.training.make_tokenizer

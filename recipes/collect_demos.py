@@ -27,6 +27,7 @@ def main(cfg: DictConfig) -> None:
         augment_every=int(cfg.augment_every), max_keyframes=int(cfg.max_keyframes), progress=bool(cfg.progress),
         engine=str(cfg.engine), ray_address=cfg.ray.address,
         perturb=PerturbConfig(**{k: float(v) for k, v in cfg.perturb.items()}),
+        variations_per_scene=int(cfg.variations_per_scene),
     ))
     print(" ".join(f"{k}={v:.2f}" if isinstance(v, float) else f"{k}={v}" for k, v in stats.items()))
 

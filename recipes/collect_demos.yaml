@@ -15,6 +15,8 @@ perturb:                # DART: noisy versions of the expert's perturbable keyfr
   translation_m: 0.0    #   rows keep the plan's clean keyframe as label; a demo is kept only if it still succeeds.
   rotation_deg: 0.0     #   Gaussian std per axis (m) and of the rotation angle (deg); 0 = clean demos
   probability: 1.0      #   chance that a perturbable keyframe is perturbed
+variations_per_scene: 1 # variation-paired demos: each scene under this many of its task's variations (its own and
+                        # the next, at most the task's count); demos_per_task counts demos; 1 = one demo per scene
 progress: true
 engine: local           # local (worker processes on this machine) | ray (Ray actors, one per worker)
 ray:

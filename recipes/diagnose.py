@@ -39,7 +39,7 @@ from nsactor.envs.data import load_demos  # noqa: E402
 from nsactor.envs.data.io import atomic_write_json  # noqa: E402
 from nsactor.envs.data.plan import PlanTolerance, on_plan, reference_states, same_objects, world_state  # noqa: E402
 from nsactor.envs.geometry import quat_to_euler_xyz_deg  # noqa: E402
-from nsactor.envs.keys import INSTRUCTION_ID  # noqa: E402
+from nsactor.envs.keys import EPISODE_ID, INSTRUCTION_ID  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 
@@ -79,11 +79,17 @@ def _why_off(state, ref, tol: PlanTolerance) -> str | None:
 
 @torch.no_grad()
 def diagnose_episode(policy, env, ds, ep, cfg: DictConfig) -> dict:
-    rows = ds.data[ep.start: ep.start + ep.rows].clone()
+    # by episode id: ``ep.start`` counts rows of the whole dataset, and ``ds`` holds only the selected tasks' rows
+    rows = ds.data[ds.data[EPISODE_ID].reshape(-1) == ep.episode_id].clone()
+    if len(rows) == 0:
+        raise RuntimeError(f"{ds.root}: episode {ep.episode_id} ({ep.task} demo {ep.index}) has no keyframe rows")
     instruction = ds.instructions[int(rows[0][INSTRUCTION_ID])]
     tol = PlanTolerance()
-    refs = reference_states(env, ep.seed)
-    td = env.reset(TensorDict({K.EPISODE_SEED: torch.tensor([ep.seed])}, batch_size=[]))
+    # variation-paired demos share a scene seed: the demo's variation is the seed's own plus an offset
+    offset = (int(ep.variation) - env.scene_variation(ep.seed)) % env.task.num_variations
+    refs = reference_states(env, ep.seed, offset)
+    td = env.reset(TensorDict({K.EPISODE_SEED: torch.tensor([ep.seed]), K.VARIATION_OFFSET: torch.tensor([offset])},
+                              batch_size=[]))
     steps, off_at, why = [], None, None
     success = False
     for k in range(int(cfg.max_keyframes)):
@@ -126,7 +132,7 @@ def diagnose_episode(policy, env, ds, ep, cfg: DictConfig) -> dict:
             break
         td = nxt.clone()
     return {"task": ep.task, "index": ep.index, "seed": ep.seed, "success": success, "keyframes": len(steps),
-            "demo_keyframes": int(ep.rows), "first_off_plan": off_at, "off_plan_because": why, "steps": steps}
+            "demo_keyframes": len(rows), "first_off_plan": off_at, "off_plan_because": why, "steps": steps}
 
 
 def summarize(episodes: list[dict]) -> dict:
@@ -186,7 +192,8 @@ def main(cfg: DictConfig) -> None:
     episodes = []
     for task in tasks:
         env = make_env(task, cameras=tuple(data["cameras"]), image_size=int(data["image_size"]), nerf_views=0,
-                       max_keyframes=int(cfg.max_keyframes))
+                       max_keyframes=int(cfg.max_keyframes),
+                       variations_per_scene=int(ds.meta.collection.get("variations_per_scene", 1)))
         demos = sorted((e for e in ds.meta.episodes if e.task == task and e.source == "expert"),
                        key=lambda e: e.index)[: int(cfg.episodes)]
         for ep in demos:

@@ -26,6 +26,7 @@ data:                         # -> nsactor.agents.training.make_dataset (the sam
     translation_m: 0.0
     rotation_deg: 0.0
     probability: 1.0
+  variations_per_scene: 1     # variation-paired demos (bc_multitask.yaml documents it)
 
 tokenizer:                    # -> nsactor.agents.training.make_tokenizer (predictor=var only)
   checkpoint: null            # default: <out stem>.tokenizer.pt, pretrained on the training demos if missing

@@ -24,7 +24,7 @@ from ..experts import ExpertPolicy
 from ..geometry import SCENE_BOUNDS, quat_multiply, quat_to_discrete_euler
 from ..keys import EPISODE_ID, INSTRUCTION_ID, IS_KEYFRAME, NERF_VALID, ROT_BINS
 from ..multitask import MultiTaskEnv
-from ..registry import task_id
+from ..registry import get_task_class, task_id
 from ..seeding import episode_seeds
 from ..sim.arena import STATIC_CAMERAS
 from .io import atomic_write_json
@@ -56,12 +56,26 @@ class CollectionConfig:
     round: int = 0  # the DAgger round that added them
     first_index: int = 0  # episode index of the first job of each task (scene seed = episode_seeds(seed, t, ..)[i])
     keep_all: bool = False  # commit every episode's rows, successful or not, and try no other seeds (DAgger)
+    # variation-paired demos: each scene (layout) is recorded under this many variations of the task (its own and
+    # the next ones, at most the task's count), so the scene alone does not tell the target; 1 = every demo its own
+    # scene and variation (RLBench)
+    variations_per_scene: int = 1
 
     def __post_init__(self):
         if not isinstance(self.perturb, PerturbConfig):
             self.perturb = PerturbConfig(**dict(self.perturb))
         if self.first_index < 0 or self.round < 0:
             raise ValueError(f"first_index and round must be >= 0, got {self.first_index}, {self.round}")
+        if int(self.variations_per_scene) != self.variations_per_scene or self.variations_per_scene < 1:
+            raise ValueError(f"variations_per_scene must be an int >= 1, got {self.variations_per_scene!r}")
+
+
+def paired_scene(index: int, variations_per_scene: int, num_variations: int) -> tuple[int, int]:
+    """Demo ``index`` of a task -> ``(scene index, variation offset)``: consecutive demos share a scene under
+    ``min(variations_per_scene, num_variations)`` variations (offsets 0, 1, ..), then the next scene follows; the
+    scene's seed is ``episode_seeds(seed, task, ..)[scene index]`` and the offset goes to ``Env.reset_scene``."""
+    m = max(1, min(int(variations_per_scene), int(num_variations)))
+    return index // m, index % m
 
 
 @dataclass(frozen=True)
@@ -127,7 +141,7 @@ def env_kwargs_of(cfg: CollectionConfig) -> dict:
     """Keyword arguments of the ``MultiTaskEnv`` every collection worker holds."""
     return dict(cameras=tuple(cfg.cameras), image_size=cfg.image_size, nerf_views=cfg.nerf_views,
                 nerf_image_size=cfg.nerf_image_size, max_keyframes=cfg.max_keyframes,
-                augment_every=cfg.augment_every)
+                augment_every=cfg.augment_every, variations_per_scene=cfg.variations_per_scene)
 
 
 def dataset_spec_of(cfg: CollectionConfig) -> DatasetSpec:
@@ -190,25 +204,27 @@ def _stored(rows: list[TensorDict], spec: DatasetSpec) -> TensorDict:
     return stored
 
 
-def _reset(env: MultiTaskEnv, task: str, seed: int) -> TensorDict:
-    return env.reset(TensorDict({K.TASK_ID: torch.tensor([task_id(task)]), K.EPISODE_SEED: torch.tensor([seed])},
-                                batch_size=[]))
+def _reset(env: MultiTaskEnv, task: str, seed: int, variation_offset: int = 0) -> TensorDict:
+    return env.reset(TensorDict({K.TASK_ID: torch.tensor([task_id(task)]), K.EPISODE_SEED: torch.tensor([seed]),
+                                 K.VARIATION_OFFSET: torch.tensor([variation_offset])}, batch_size=[]))
 
 
 def record_demo(env: MultiTaskEnv, policy, task: str, index: int, seed: int, spec: DatasetSpec,
-                perturb: PerturbConfig | None = None):
+                perturb: PerturbConfig | None = None, variations_per_scene: int = 1):
     """Run the expert on one seeded scene in this process; returns ``(rows, success, variation, instruction)``.
 
-    What every collection worker runs (``episode_fn`` of the rollout engine; ``index`` is not needed: the scene is
-    the seed's). With ``perturb`` active (DART), the plan is executed once clean to find its perturbable keyframes,
+    What every collection worker runs (``episode_fn`` of the rollout engine). The scene is the seed's; ``index``
+    gives the variation offset of variation-paired demos (``paired_scene``; 0 when ``variations_per_scene`` is 1).
+    With ``perturb`` active (DART), the plan is executed once clean to find its perturbable keyframes,
     then the demo executes noisy versions of them while every row keeps the plan's clean keyframe as its label; the
     noise comes from the scene seed, so a demo is reproducible."""
+    _, offset = paired_scene(index, variations_per_scene, env.task_env(task).task.num_variations)
     eligible, rng = [], None
     if perturb is not None and perturb.active:
         tol = PlanTolerance()
-        eligible = perturbable(reference_states(env.task_env(task), seed), tol)
-        rng = np.random.default_rng([seed, 0xDA27])
-    td = _reset(env, task, seed)
+        eligible = perturbable(reference_states(env.task_env(task), seed, offset), tol)
+        rng = np.random.default_rng([seed, 0xDA27] + ([offset] if offset else []))  # unpaired demos: as before
+    td = _reset(env, task, seed, offset)
     instruction = str(td.get_non_tensor(K.INSTRUCTION))
     obs = td.exclude(*_STRINGS)
     rows: list[TensorDict] = []
@@ -319,6 +335,8 @@ class CollectionRun:
         if cfg.source == "expert":  # the demos' noise is a property of the whole dataset
             collection["perturb"] = {k: getattr(cfg.perturb, k) for k in ("translation_m", "rotation_deg",
                                                                           "probability")}
+            if cfg.variations_per_scene > 1:  # datasets from before variation pairing keep their metadata
+                collection["variations_per_scene"] = int(cfg.variations_per_scene)
         self.writer = DemoWriter(cfg.out, self.spec, capacity=max(1, per_demo * cfg.demos_per_task * len(cfg.tasks)),
                                  collection=collection)
         done = self.writer.committed()
@@ -335,7 +353,9 @@ class CollectionRun:
             limit = first + cfg.demos_per_task * attempts
             candidates = [i for i in range(first, limit) if i not in have and i not in self.failed.get(t, set())]
             seeds = episode_seeds(cfg.seed, t, limit)
-            self.jobs.extend((t, i, seeds[i]) for i in candidates)
+            n_var = get_task_class(t).num_variations
+            # the scene of demo i (paired_scene: demo i itself unless variations_per_scene > 1)
+            self.jobs.extend((t, i, seeds[paired_scene(i, cfg.variations_per_scene, n_var)[0]]) for i in candidates)
         self.order = list(self.jobs)  # the commit order
         self.cursor = 0  # commits wait on self.order[cursor]
         self.waiting: dict[tuple, tuple | None] = {}  # finished jobs not yet committed: job -> result (None: failed)
@@ -454,7 +474,8 @@ def _collect(cfg: CollectionConfig, policy_factory, episode_fn) -> dict:
 def collect_demos(cfg: CollectionConfig) -> dict:
     """Collect (or complete) ``demos_per_task`` expert demos per task into ``cfg.out`` (DART noise with
     ``cfg.perturb``); returns the run stats."""
-    return _collect(cfg, ExpertPolicy, functools.partial(record_demo, perturb=cfg.perturb))
+    return _collect(cfg, ExpertPolicy, functools.partial(record_demo, perturb=cfg.perturb,
+                                                         variations_per_scene=cfg.variations_per_scene))
 
 
 def collect_labelled_rollouts(cfg: CollectionConfig, policy_factory,
@@ -466,7 +487,7 @@ def collect_labelled_rollouts(cfg: CollectionConfig, policy_factory,
     > 0) to the dataset at ``cfg.out`` (one atomic commit per episode, ``source="dagger"``, ``round=cfg.round``; a
     killed run resumes). Returns the run stats, with ``on_plan_fraction`` (states stored with the plan's label /
     states seen) and ``replanned`` (rows relabelled)."""
-    cfg = replace(cfg, source="dagger", keep_all=True, perturb=PerturbConfig())
+    cfg = replace(cfg, source="dagger", keep_all=True, perturb=PerturbConfig(), variations_per_scene=1)
     stats = _collect(cfg, policy_factory, functools.partial(record_labelled_rollout, tolerance=tolerance,
                                                             max_keyframes=cfg.max_keyframes, replan=replan,
                                                             replan_limit=replan_limit))

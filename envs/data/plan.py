@@ -139,10 +139,10 @@ def on_plan(state: WorldState, ref: WorldState, tol: PlanTolerance) -> bool:
     return float(quat_angle_deg(state.tcp_quat, ref.tcp_quat)) <= tol.tcp_deg
 
 
-def reference_states(env, seed: int) -> list[WorldState]:
-    """Reset ``env`` to the scene of ``seed``, execute the expert's plan, return ``[ref_0, .., ref_K]``; ``env`` is left
-    at the end of the plan (reset it again before using the scene)."""
-    env.reset_scene(seed)
+def reference_states(env, seed: int, variation_offset: int = 0) -> list[WorldState]:
+    """Reset ``env`` to the scene of ``seed`` (``variation_offset``: ``Env.reset_scene``'s), execute the expert's plan,
+    return ``[ref_0, .., ref_K]``; ``env`` is left at the end of the plan (reset it again before using the scene)."""
+    env.reset_scene(seed, variation_offset=variation_offset)
     refs = [world_state(env)]
     for kf in env.expert_plan:
         env.executor.execute(kf)

@@ -135,8 +135,8 @@ def export_episode(job: dict) -> dict:
         # wrapped for this one demo
         orig_reset = e.reset_scene
 
-        def reset_and_capture(seed, variation=None):
-            orig_reset(seed, variation)
+        def reset_and_capture(seed, variation=None, variation_offset=0):
+            orig_reset(seed, variation, variation_offset)
             capture()
 
         e.reset_scene = reset_and_capture

@@ -129,7 +129,8 @@ class DatasetSpec:
 class Episode:
     episode_id: int
     task: str
-    index: int  # episode index within its task (seed = episode_seeds(seed, task, ...)[index])
+    index: int  # episode index within its task (seed = episode_seeds(seed, task, ...)[index]; variation-paired demos:
+    #            [collection.paired_scene(index, ..)[0]], the scene shared by consecutive indices)
     seed: int
     variation: int
     instruction: str

@@ -50,18 +50,20 @@ def test_smoke_full_pipeline_with_reports_and_rerun(tmp_path, data_dir):
     meta = read_metadata(out / "dagger")
     assert {(e.source, e.round) for e in meta.episodes} == {("dagger", 0)} and len(meta.episodes) == 2
     assert sum(e.rows for e in meta.episodes) == rnd["rows"]
-    # the closed-loop diagnosis of the final checkpoint on its own training demos
+    # the closed-loop diagnosis of the final checkpoint on its own training demos; the second task of the dataset,
+    # so its rows do not start at the dataset's first row
     diag = subprocess.run([sys.executable, "recipes/diagnose.py", f"checkpoint={out / 'checkpoints' / 'final.pt'}",
-                           "tasks=[phone_on_base]", "episodes=1", "max_keyframes=3", f"out={tmp_path / 'diag'}"],
+                           "tasks=[slide_block_to_color_target]", "episodes=1", "max_keyframes=3",
+                           f"out={tmp_path / 'diag'}"],
                           cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert diag.returncode == 0, diag.stderr[-3000:]
     report = json.loads((tmp_path / "diag" / "diagnose.json").read_text())
     (ep,) = report["episodes"]
-    assert ep["task"] == "phone_on_base" and ep["index"] == 0 and 1 <= ep["keyframes"] <= 3
+    assert ep["task"] == "slide_block_to_color_target" and ep["index"] == 0 and 1 <= ep["keyframes"] <= 3
     first = ep["steps"][0]
     assert first["on_plan"] and first["rgb_diff"] < 1.0 and first["gripper_dist_cm"] < 0.1  # the demo's own scene
     assert first["trans_err_recorded_cm"] == pytest.approx(first["trans_err_closed_cm"], abs=0.5)
-    assert set(report["tasks"]["phone_on_base"]) >= {"success", "off_plan", "trans_err_recorded_cm",
+    assert set(report["tasks"]["slide_block_to_color_target"]) >= {"success", "off_plan", "trans_err_recorded_cm",
                                                      "trans_err_closed_cm"}
     assert (tmp_path / "diag" / "diagnose.png").stat().st_size > 1000
     assert len(first["trans_err_closed_xyz_cm"]) == 3
