@@ -11,6 +11,9 @@ every keyframe step ``k`` it is also run on the demo's *recorded* observation ``
 - the predictions against the demo's label ``k``: translation error (cm, and per world axis: a shelf's height shows in
   z) and worst-axis rotation error (deg) on the recorded and on the closed-loop observation, gripper and collision
   agreement;
+- the recorded observation under the task's other instructions in the dataset (``instruction_swaps`` of them): how
+  far the predicted translation moves (``instruction_swap_cm``; 0 cm: the scene alone decides, the instruction is
+  ignored);
 - the closed-loop state against the expert's plan (``nsactor.envs.data.plan``): on plan or not, and which
   criterion failed first (gripper far from the plan's pose, an object moved, the gripper command).
 
@@ -78,7 +81,7 @@ def _why_off(state, ref, tol: PlanTolerance) -> str | None:
 
 
 @torch.no_grad()
-def diagnose_episode(policy, env, ds, ep, cfg: DictConfig) -> dict:
+def diagnose_episode(policy, env, ds, ep, cfg: DictConfig, other_instructions: tuple[str, ...] = ()) -> dict:
     # by episode id: ``ep.start`` counts rows of the whole dataset, and ``ds`` holds only the selected tasks' rows
     rows = ds.data[ds.data[EPISODE_ID].reshape(-1) == ep.episode_id].clone()
     if len(rows) == 0:
@@ -107,6 +110,16 @@ def diagnose_episode(policy, env, ds, ep, cfg: DictConfig) -> dict:
             rec.set(K.INSTRUCTION, instruction)
             label = rec[K.ACTION].clone()
             rec_act = policy(rec.exclude(K.ACTION))[K.ACTION]
+            # the same recorded observation under the task's other instructions: how far the translation moves
+            # (0 cm: the prediction ignores the instruction; the scene alone decides)
+            shifts = []
+            for other in other_instructions:
+                if other != instruction:
+                    rec.set(K.INSTRUCTION, other)
+                    moved = policy(rec.exclude(K.ACTION))[K.ACTION][K.POSITION] - rec_act[K.POSITION]
+                    shifts.append(round(100.0 * float(moved.norm()), 2))
+            if shifts:
+                step["instruction_swap_cm"] = shifts
             cam, rcam = obs[K.CAMERAS, "front"], rec[K.CAMERAS, "front"]
             step |= {
                 "rgb_diff": float((cam[K.RGB].float() - rcam[K.RGB].float()).abs().mean()),
@@ -153,10 +166,21 @@ def summarize(episodes: list[dict]) -> dict:
                                  sorted({e["off_plan_because"] for e in eps if e["off_plan_because"]})},
             "trans_err_recorded_cm": mean("trans_err_recorded_cm"), "trans_err_closed_cm": mean("trans_err_closed_cm"),
             "rot_err_recorded_deg": mean("rot_err_recorded_deg"), "rot_err_closed_deg": mean("rot_err_closed_deg"),
+            # the recorded observations under another instruction of the task (the dataset's): mean move of the
+            # translation, and the fraction of (keyframe, instruction) pairs where it moved less than 1 cm
+            **_swap_summary([s for s in paired if "instruction_swap_cm" in s]),
             "first_step_trans_err_closed_cm": mean("trans_err_closed_cm", first_steps),
             "gripper_dist_cm": mean("gripper_dist_cm"),
         }
     return out
+
+
+def _swap_summary(steps: list[dict]) -> dict:
+    shifts = [v for s in steps for v in s["instruction_swap_cm"]]
+    if not shifts:
+        return {}
+    return {"instruction_swap_cm": round(float(np.mean(shifts)), 3),
+            "instruction_ignored_fraction": round(float(np.mean([v < 1.0 for v in shifts])), 3)}
 
 
 def plot(episodes: list[dict], path: Path) -> None:
@@ -196,8 +220,11 @@ def main(cfg: DictConfig) -> None:
                        variations_per_scene=int(ds.meta.collection.get("variations_per_scene", 1)))
         demos = sorted((e for e in ds.meta.episodes if e.task == task and e.source == "expert"),
                        key=lambda e: e.index)[: int(cfg.episodes)]
+        # the task's other instructions in the dataset (at most instruction_swaps of them, in order)
+        others = tuple(sorted({e.instruction for e in ds.meta.episodes if e.task == task}))
         for ep in demos:
-            episodes.append(diagnose_episode(policy, env, ds, ep, cfg))
+            swaps = tuple(i for i in others if i != ep.instruction)[: int(cfg.get("instruction_swaps", 3))]
+            episodes.append(diagnose_episode(policy, env, ds, ep, cfg, swaps))
             print(f"{task} demo {ep.index}: success {episodes[-1]['success']}, off plan at "
                   f"{episodes[-1]['first_off_plan']} ({episodes[-1]['off_plan_because']})")
         env.close()
@@ -208,7 +235,9 @@ def main(cfg: DictConfig) -> None:
     for task, s in report["tasks"].items():
         print(f"{task}: success {100 * s['success']:.0f}%, translation error recorded {s['trans_err_recorded_cm']} cm "
               f"vs closed loop {s['trans_err_closed_cm']} cm; off plan at steps {s['off_plan']} "
-              f"({s['off_plan_because']})")
+              f"({s['off_plan_because']})" + (f"; another instruction moves it {s['instruction_swap_cm']} cm, < 1 cm "
+                                              f"in {100 * s['instruction_ignored_fraction']:.0f}% of keyframes"
+                                              if "instruction_swap_cm" in s else ""))
 
 
 if __name__ == "__main__":

@@ -5,6 +5,7 @@ episodes: 10          # training demos per task (their own scenes, first indices
 data_dir: null        # null: the demos the checkpoint was trained on (from its run config)
 max_keyframes: 25
 threads: 2
+instruction_swaps: 3  # per recorded keyframe, predict again under up to this many of the task's other instructions
 out: diagnose         # diagnose.json and diagnose.png
 
 hydra:

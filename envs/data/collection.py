@@ -12,6 +12,7 @@ from __future__ import annotations
 import functools
 from collections import Counter, deque
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -30,7 +31,7 @@ from ..sim.arena import STATIC_CAMERAS
 from .io import atomic_write_json
 from .plan import PlanTolerance, advance, on_plan, perturbable, reference_states, world_state
 from .rollout import EngineConfig, WorkerSpec, run_rollouts
-from .storage import DatasetSpec, DemoWriter
+from .storage import METADATA, DatasetSpec, DemoWriter, read_metadata
 
 
 @dataclass
@@ -332,6 +333,11 @@ class CollectionRun:
             "seed": cfg.seed, "augment_every": cfg.augment_every, "max_keyframes": cfg.max_keyframes,
             "cameras": {c.name: {"eye": c.eye, "target": c.target, "fovy": c.fovy} for c in STATIC_CAMERAS},
         }
+        if cfg.source == "expert" and (Path(cfg.out) / METADATA).exists():  # pairing is one rule for every demo
+            had = int(read_metadata(cfg.out).collection.get("variations_per_scene", 1))
+            if had != cfg.variations_per_scene:
+                raise ValueError(f"{cfg.out}: its demos were collected with variations_per_scene={had}; completing "
+                                 f"them with {cfg.variations_per_scene} would mix two scene rules (use another out)")
         if cfg.source == "expert":  # the demos' noise is a property of the whole dataset
             collection["perturb"] = {k: getattr(cfg.perturb, k) for k in ("translation_m", "rotation_deg",
                                                                           "probability")}

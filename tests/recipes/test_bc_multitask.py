@@ -19,7 +19,7 @@ ROOT = Path(__file__).resolve().parents[2]
 TASKS = "tasks=[phone_on_base,slide_block_to_color_target]"
 SMALL = ["demos_per_task=2", "data.image_size=64", "data.nerf_views=3", "data.nerf_image_size=16",
          "data.augment_every=0", "tokenizer.pretrain_steps=5", "tokenizer.batch_size=8", "progress=false",
-         "train.batch_size=4", "train.warmup_steps=2"]
+         "train.batch_size=4", "train.warmup_steps=2", "data.variations_per_scene=2"]  # slide: one scene, 2 variations
 
 
 def _run(args, timeout=600, env=None):
@@ -62,11 +62,17 @@ def test_smoke_full_pipeline_with_reports_and_rerun(tmp_path, data_dir):
     assert ep["task"] == "slide_block_to_color_target" and ep["index"] == 0 and 1 <= ep["keyframes"] <= 3
     first = ep["steps"][0]
     assert first["on_plan"] and first["rgb_diff"] < 1.0 and first["gripper_dist_cm"] < 0.1  # the demo's own scene
-    assert first["trans_err_recorded_cm"] == pytest.approx(first["trans_err_closed_cm"], abs=0.5)
+    # the stored depth is quantized (mm), so a 4-step model's flat heatmap may pick another voxel on the recorded copy:
+    # the observations are compared, not the predictions
+    assert first["depth_diff_cm"] < 0.1
     assert set(report["tasks"]["slide_block_to_color_target"]) >= {"success", "off_plan", "trans_err_recorded_cm",
                                                      "trans_err_closed_cm"}
     assert (tmp_path / "diag" / "diagnose.png").stat().st_size > 1000
     assert len(first["trans_err_closed_xyz_cm"]) == 3
+    # the paired slide demos hold two instructions: every recorded keyframe is also predicted under the other one
+    assert all(len(s["instruction_swap_cm"]) == 1 and s["instruction_swap_cm"][0] >= 0 for s in ep["steps"]
+               if "trans_err_recorded_cm" in s)
+    assert 0 <= report["tasks"]["slide_block_to_color_target"]["instruction_ignored_fraction"] <= 1
     # a checkpoint decodes as saved (argmax) unless evaluate.py's translation_decode overrides it
     from nsactor.agents.training import load_policy
 

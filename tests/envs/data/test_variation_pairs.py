@@ -104,6 +104,10 @@ def test_paired_collection_records_each_scene_under_two_variations(tmp_path):
     assert torch.equal(first[0], first[1])
     ends = [r[-1][K.ACTION, K.POSITION] for r in rows]
     assert float((ends[0] - ends[1]).norm()) > 0.05
+    # completing the dataset under another pairing rule is refused (its scenes would repeat)
+    with pytest.raises(ValueError, match="variations_per_scene=2; completing them with 1"):
+        collect_demos(CollectionConfig(tasks=["phone_on_base"], demos_per_task=5, out=str(out), workers=1, seed=0,
+                                       progress=False, **SMALL))
 
 
 def test_bad_pairing_settings_and_the_dataset_folder():
