@@ -14,6 +14,9 @@ every keyframe step ``k`` it is also run on the demo's *recorded* observation ``
 - the recorded observation under the task's other instructions in the dataset (``instruction_swaps`` of them): how
   far the predicted translation moves (``instruction_swap_cm``; 0 cm: the scene alone decides, the instruction is
   ignored);
+- per task, ``condition_separation``: the relative difference of two of its instructions' sentence embeddings, of
+  the FiLM condition ``MLP(lang, proprio)`` made from them and of the coarse encoder's FiLM parameters (how much of
+  what tells the variations apart reaches the encoders);
 - the closed-loop state against the expert's plan (``nsactor.envs.data.plan``): on plan or not, and which
   criterion failed first (gripper far from the plan's pose, an object moved, the gripper command).
 
@@ -175,6 +178,29 @@ def summarize(episodes: list[dict]) -> dict:
     return out
 
 
+@torch.no_grad()
+def condition_separation(policy, instructions: list[str]) -> dict | None:
+    """How much of the difference between two instructions survives into the encoders' FiLM condition: the relative
+    difference ``|a - b| / mean(|a|, |b|)`` of the sentence embeddings, of ``cond = MLP(lang, proprio)`` and of the
+    coarse encoder's FiLM parameters, for the first two instructions (proprio: open gripper at time -1)."""
+    nets = [m for m in policy.modules() if type(m).__name__ == "NSactorNet"]
+    prepare = [m for m in policy.modules() if getattr(m, "language_encoder", None) is not None]
+    if len(instructions) < 2 or not nets or not prepare or getattr(nets[0], "cond", None) is None:
+        return None
+    net, enc = nets[0], prepare[0].language_encoder
+    lang = torch.as_tensor(enc.encode(list(instructions[:2]))).float()
+    proprio = torch.tensor([[1.0, 0.04, 0.04, -1.0]]).expand(2, 4)
+    cond = net.cond(torch.cat([lang, proprio], dim=-1))
+
+    def rel(x):
+        return round(float((x[0] - x[1]).norm() / (0.5 * (x[0].norm() + x[1].norm())).clamp_min(1e-12)), 3)
+
+    out = {"instructions": list(instructions[:2]), "embedding": rel(lang), "condition": rel(cond)}
+    if getattr(net.encoder, "film", None) is not None:
+        out["film"] = rel(net.encoder.film(cond))
+    return out
+
+
 def _swap_summary(steps: list[dict]) -> dict:
     shifts = [v for s in steps for v in s["instruction_swap_cm"]]
     if not shifts:
@@ -229,7 +255,12 @@ def main(cfg: DictConfig) -> None:
                   f"{episodes[-1]['first_off_plan']} ({episodes[-1]['off_plan_because']})")
         env.close()
     out = Path(cfg.out)
-    report = {"checkpoint": str(cfg.checkpoint), "tasks": summarize(episodes), "episodes": episodes}
+    summary = summarize(episodes)
+    for task in tasks:  # the FiLM condition's view of the task's instructions (None: one instruction)
+        sep = condition_separation(policy, sorted({e.instruction for e in ds.meta.episodes if e.task == task}))
+        if sep is not None and task in summary:
+            summary[task]["condition_separation"] = sep
+    report = {"checkpoint": str(cfg.checkpoint), "tasks": summary, "episodes": episodes}
     atomic_write_json(out / "diagnose.json", report)
     plot(episodes, out / "diagnose.png")
     for task, s in report["tasks"].items():

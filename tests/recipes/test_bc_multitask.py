@@ -72,7 +72,10 @@ def test_smoke_full_pipeline_with_reports_and_rerun(tmp_path, data_dir):
     # the paired slide demos hold two instructions: every recorded keyframe is also predicted under the other one
     assert all(len(s["instruction_swap_cm"]) == 1 and s["instruction_swap_cm"][0] >= 0 for s in ep["steps"]
                if "trans_err_recorded_cm" in s)
-    assert 0 <= report["tasks"]["slide_block_to_color_target"]["instruction_ignored_fraction"] <= 1
+    slide = report["tasks"]["slide_block_to_color_target"]
+    assert 0 <= slide["instruction_ignored_fraction"] <= 1
+    sep = slide["condition_separation"]  # two slide instructions: different embeddings, conditions, FiLM
+    assert len(set(sep["instructions"])) == 2 and sep["embedding"] > 0.05 and sep["condition"] > 0 and sep["film"] >= 0
     # a checkpoint decodes as saved (argmax) unless evaluate.py's translation_decode overrides it
     from nsactor.agents.training import load_policy
 
