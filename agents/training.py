@@ -97,8 +97,8 @@ def dataset_dir(data_cfg: DictConfig, tasks: list[str], demos_per_task: int, see
     perturb = perturb_config(data_cfg)
     if perturb.active:  # clean demos keep the folder names they had before DART existed
         key["perturb"] = [perturb.translation_m, perturb.rotation_deg, perturb.probability]
-    if variations_per_scene(data_cfg) > 1:  # and unpaired ones those from before variation pairing
-        key["variations_per_scene"] = variations_per_scene(data_cfg)
+    if (paired := variations_per_scene(data_cfg)) > 1:  # and unpaired ones those from before variation pairing
+        key["variations_per_scene"] = paired
     key = json.dumps(key, sort_keys=True, default=list)
     return Path(data_cfg.root) / f"demos_{hashlib.sha1(key.encode()).hexdigest()[:10]}"
 

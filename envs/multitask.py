@@ -71,10 +71,7 @@ class MultiTaskEnv(EnvBase):
             seed = s if s >= 0 else None
         if seed is None:
             seed = int(self._rng.integers(2**62))
-        offset = 0
-        if tensordict is not None and K.VARIATION_OFFSET in tensordict.keys():
-            offset = int(tensordict[K.VARIATION_OFFSET].reshape(-1)[0])
-        return self.current._reset(None, seed=seed, variation_offset=offset)
+        return self.current._reset(tensordict, seed=seed)  # the task env reads the rest (variation_offset)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         return self.current._step(tensordict)

@@ -37,7 +37,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from nsactor.agents.nsactor import NSactorConfig  # noqa: E402
+from nsactor.agents.nsactor import NSactorConfig, NSactorNet, PrepareInputs  # noqa: E402
 from nsactor.agents.training import data_settings, dataset_dir, load_policy, load_training_checkpoint  # noqa: E402
 from nsactor.envs import keys as K  # noqa: E402
 from nsactor.envs import make_env, resolve_tasks  # noqa: E402
@@ -183,8 +183,8 @@ def condition_separation(policy, instructions: list[str]) -> dict | None:
     """How much of the difference between two instructions survives into the encoders' FiLM condition: the relative
     difference ``|a - b| / mean(|a|, |b|)`` of the sentence embeddings, of ``cond = MLP(lang, proprio)`` and of the
     coarse encoder's FiLM parameters, for the first two instructions (proprio: open gripper at time -1)."""
-    nets = [m for m in policy.modules() if type(m).__name__ == "NSactorNet"]
-    prepare = [m for m in policy.modules() if getattr(m, "language_encoder", None) is not None]
+    nets = [m for m in policy.modules() if isinstance(m, NSactorNet)]
+    prepare = [m for m in policy.modules() if isinstance(m, PrepareInputs) and m.language_encoder is not None]
     if len(instructions) < 2 or not nets or not prepare or getattr(nets[0], "cond", None) is None:
         return None
     net, enc = nets[0], prepare[0].language_encoder
@@ -240,16 +240,15 @@ def main(cfg: DictConfig) -> None:
     policy = load_policy(str(cfg.checkpoint))
     data = run_cfg["data"]
     episodes = []
+    instructions = {t: sorted({e.instruction for e in ds.meta.episodes if e.task == t}) for t in tasks}
     for task in tasks:
         env = make_env(task, cameras=tuple(data["cameras"]), image_size=int(data["image_size"]), nerf_views=0,
                        max_keyframes=int(cfg.max_keyframes),
                        variations_per_scene=int(ds.meta.collection.get("variations_per_scene", 1)))
         demos = sorted((e for e in ds.meta.episodes if e.task == task and e.source == "expert"),
                        key=lambda e: e.index)[: int(cfg.episodes)]
-        # the task's other instructions in the dataset (at most instruction_swaps of them, in order)
-        others = tuple(sorted({e.instruction for e in ds.meta.episodes if e.task == task}))
-        for ep in demos:
-            swaps = tuple(i for i in others if i != ep.instruction)[: int(cfg.get("instruction_swaps", 3))]
+        for ep in demos:  # the task's other instructions in the dataset (at most instruction_swaps, in order)
+            swaps = tuple(i for i in instructions[task] if i != ep.instruction)[: int(cfg.get("instruction_swaps", 3))]
             episodes.append(diagnose_episode(policy, env, ds, ep, cfg, swaps))
             print(f"{task} demo {ep.index}: success {episodes[-1]['success']}, off plan at "
                   f"{episodes[-1]['first_off_plan']} ({episodes[-1]['off_plan_because']})")
@@ -257,7 +256,7 @@ def main(cfg: DictConfig) -> None:
     out = Path(cfg.out)
     summary = summarize(episodes)
     for task in tasks:  # the FiLM condition's view of the task's instructions (None: one instruction)
-        sep = condition_separation(policy, sorted({e.instruction for e in ds.meta.episodes if e.task == task}))
+        sep = condition_separation(policy, instructions[task])
         if sep is not None and task in summary:
             summary[task]["condition_separation"] = sep
     report = {"checkpoint": str(cfg.checkpoint), "tasks": summary, "episodes": episodes}
