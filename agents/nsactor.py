@@ -49,6 +49,7 @@ from nsactor.envs.keys import NERF_VALID, ROT_BINS
 from nsactor.modules.condenser import CondenserConfig, DimensionCondenser, DimensionExpander, birds_eye_view
 from nsactor.modules.conventions import NUM_ROTATION_BINS, ROTATION_RESOLUTION_DEG, SCENE_BOUNDS
 from nsactor.modules.feature_field import FeatureField, FeatureFieldConfig, gather_pixels, sample_rays
+from nsactor.modules.language import VocabularyWhitening, VocabularyWhiteningConfig
 from nsactor.modules.next_scale_transformer import NextScaleTransformer, NextScaleTransformerConfig
 from nsactor.modules.q_heads import (
     TRANSLATION_DECODES,
@@ -75,6 +76,7 @@ VOLUME_BASE = "volume_base"  # [B, C, D, D, D] the volume v_ns is added to (v, o
 PREDICTORS = ("var", "none")
 BRANCH_LEVELS = ("coarse", "fine")
 TOKEN_MODES = ("soft", "hard")
+LANG_NORMS = ("none", "whiten")
 LOSS_KEYS = (A.LOSS_TRANS, A.LOSS_ROT, A.LOSS_OPEN, A.LOSS_COLLIDE, A.LOSS_RECON, A.LOSS_TOKEN)
 # Version of the model's parameter layout and config schema inside checkpoints; bump when either changes.
 MODEL_SCHEMA_VERSION = 3
@@ -141,6 +143,11 @@ class NSactorConfig:
         transformer: next-scale transformer config (vocabulary / latent channels / scales follow ``vqvae``).
         heads: Q-head config; its ``in_channels``, ``grid_sizes`` and ``lang_dim`` follow this config.
         lang_dim: sentence-embedding size (MiniLM 384; CLIP 512/768).
+        lang_norm: what the network does to the sentence embedding before any layer reads it: ``"none"`` (the raw
+            embedding) or ``"whiten"`` (:class:`~nsactor.modules.language.VocabularyWhitening`, fitted on the training
+            dataset's distinct instructions when the agent is built: every direction in which they differ at
+            comparable scale, so a variation's word is not drowned by the task's sentence).
+        lang_whiten_shrink: the whitening's ``eps / mean(eigenvalue)`` (0: full whitening).
         feat_dim: size of the 2D feature teacher's embedding regressed by the field.
         field: feature-field settings other than the sizes above.
         token_temperature: softmax temperature of the soft token embeddings.
@@ -174,6 +181,8 @@ class NSactorConfig:
     transformer: NextScaleTransformerConfig = field(default_factory=NextScaleTransformerConfig.paper)
     heads: QHeadsConfig = field(default_factory=lambda: QHeadsConfig(hidden=256, trans_hidden=64, pool="max"))
     lang_dim: int = 384
+    lang_norm: str = "none"
+    lang_whiten_shrink: float = 0.1
     feat_dim: int = 384
     condenser_hidden: int = 64
     condenser_reduced: int = 8
@@ -209,6 +218,8 @@ class NSactorConfig:
         if self.translation_decode not in TRANSLATION_DECODES:
             raise ValueError(f"translation_decode must be one of {TRANSLATION_DECODES}, "
                              f"got {self.translation_decode!r}")
+        if self.lang_norm not in LANG_NORMS:
+            raise ValueError(f"lang_norm must be one of {LANG_NORMS}, got {self.lang_norm!r}")
         if self.token_temperature <= 0:
             raise ValueError(f"token_temperature must be > 0, got {self.token_temperature}")
         if not isinstance(self.cond_dim, int) or self.cond_dim < 0:
@@ -285,6 +296,9 @@ class NSactorConfig:
     # --- derived module configs ----------------------------------------------------------
     def voxelizer_config(self, level: int = 0) -> VoxelizerConfig:
         return VoxelizerConfig(grid_size=self.levels[level], bounds=self.bounds, features=self.voxel_features)
+
+    def lang_whitening_config(self) -> VocabularyWhiteningConfig:
+        return VocabularyWhiteningConfig(dim=self.lang_dim, shrink=float(self.lang_whiten_shrink))
 
     def unet_config(self, in_channels: int = 10) -> UNet3DConfig:
         return UNet3DConfig(in_channels=in_channels, channels=self.unet_channels, out_channels=self.feature_channels,
@@ -402,6 +416,8 @@ class NSactorNet(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.use_kv_cache = cfg.kv_cache  # inference with the KV cache (scale by scale), equal to teacher forcing
+        if cfg.lang_norm == "whiten":
+            self.lang_norm = VocabularyWhitening(cfg.lang_whitening_config())
         if cfg.cond_dim:
             self.cond = nn.Sequential(nn.Linear(cfg.lang_dim + 4, cfg.cond_dim), nn.SiLU(),
                                       nn.Linear(cfg.cond_dim, cfg.cond_dim))
@@ -512,6 +528,8 @@ class NSactorNet(nn.Module):
                 target_position: torch.Tensor | None = None, current_rot_bins: torch.Tensor | None = None):
         cfg = self.cfg
         B = points.shape[0]
+        if cfg.lang_norm == "whiten":  # every reader of the instruction (FiLM condition, heads, transformer) sees it
+            lang = self.lang_norm(lang)
         cond = self.cond(torch.cat([lang, proprio], dim=-1)) if cfg.cond_dim else None
         voxels = self.voxelizer(points, colors)
         v = self.encoder(voxels, cond)

@@ -332,9 +332,22 @@ def language_encoder():
     return MiniLMLanguageEncoder()
 
 
-def build_agent(cfg: NSactorConfig, semantic_labels: list[str] | None, tokenizer=None):
+def training_instructions(dataset) -> list[str]:
+    """The distinct instruction strings of the rows a dataset selected (its training vocabulary)."""
+    ids = torch.unique(dataset.data[INSTRUCTION_ID].reshape(-1)).tolist()
+    return [dataset.instructions[int(i)] for i in ids]
+
+
+def build_agent(cfg: NSactorConfig, semantic_labels: list[str] | None, tokenizer=None,
+                instructions: list[str] | None = None):
+    """A fresh actor and its loss. ``instructions``: the training vocabulary, which ``lang_norm="whiten"`` is fitted
+    on (a resumed run then loads the fitted statistics from its checkpoint)."""
     enc = language_encoder()
     actor = make_actor(cfg, enc)
+    if cfg.lang_norm == "whiten":
+        if not instructions:
+            raise ValueError("lang_norm='whiten' needs the training instructions to fit on, got none")
+        actor.net.lang_norm.fit(enc.encode(sorted(set(instructions))).float())
     if tokenizer is not None:
         actor.net.tokenizer.load_state_dict(tokenizer.state_dict())
         actor.net.tokenizer.requires_grad_(False)

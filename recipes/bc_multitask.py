@@ -47,6 +47,7 @@ from nsactor.agents.training import (
     run_dagger_round,
     save_training_checkpoint,
     train_step,
+    training_instructions,
 )
 from nsactor.envs import eval_only_tasks, registered_tasks
 from nsactor.envs.data import EvalConfig, evaluate_policy
@@ -76,7 +77,8 @@ def make_buffer(cfg: DictConfig, tasks: list[str], settings: dict):
 
 def make_model(cfg: DictConfig, model_cfg, dataset, out: Path):
     tokenizer, tok_info = make_tokenizer(cfg.tokenizer, model_cfg, dataset, out, int(cfg.seed), progress=cfg.progress)
-    actor, loss = build_agent(model_cfg, dataset.semantic_labels, tokenizer)
+    actor, loss = build_agent(model_cfg, dataset.semantic_labels, tokenizer,
+                              instructions=training_instructions(dataset))
     return model_cfg, actor, loss, tok_info
 
 

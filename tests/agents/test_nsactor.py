@@ -327,3 +327,40 @@ def test_hard_tokens_decode_the_argmax_codes_with_a_straight_through_gradient(de
     assert net.transformer.head.weight.grad.abs().sum() > 0  # the straight-through path reaches the transformer
     with pytest.raises(ValueError, match="token_mode"):
         NSactorConfig.cpu(token_mode="gumbel")
+
+
+def test_whitened_language_separates_a_tasks_variations_and_survives_the_checkpoint(demos, encoder, tmp_path):
+    from nsactor.agents.checkpoint import save_checkpoint
+    from nsactor.agents.nsactor import MODEL_SCHEMA_VERSION
+    from nsactor.agents.training import build_agent, load_policy, training_instructions
+
+    ds = load_demos(demos, batch_size=2, seed=0, keyframes_only=True)
+    vocab = training_instructions(ds)
+    assert set(vocab) == {e.instruction for e in ds.meta.episodes} and len(vocab) == len(set(vocab))
+    pair = ["turn left tap", "turn right tap"]
+    E = encoder.encode(pair).float()
+    prop = torch.tensor([[1.0, 0.04, 0.04, -1.0]]).expand(2, 4)
+
+    def rel(x):
+        return float((x[0] - x[1]).norm() / (0.5 * (x[0].norm() + x[1].norm())))
+
+    sep = {}
+    for norm in ("none", "whiten"):
+        torch.manual_seed(0)
+        cfg = NSactorConfig.cpu(lang_norm=norm)
+        actor, _ = build_agent(cfg, ds.semantic_labels, instructions=vocab + pair)
+        net = actor.net
+        with torch.no_grad():
+            lang = net.lang_norm(E) if norm == "whiten" else E
+            sep[norm] = rel(net.cond(torch.cat([lang, prop], -1)))
+    # at initialization the FiLM condition of the two taps differs several times more once whitened
+    assert int(net.lang_norm.fitted_on) == len(set(vocab + pair)) and sep["whiten"] > 3 * sep["none"], sep
+    with pytest.raises(ValueError, match="training instructions"):
+        build_agent(NSactorConfig.cpu(lang_norm="whiten"), ds.semantic_labels)
+    with pytest.raises(ValueError, match="lang_norm"):
+        NSactorConfig.cpu(lang_norm="pca")
+    path = tmp_path / "ck.pt"
+    save_checkpoint(path, {"model_schema": MODEL_SCHEMA_VERSION, "model_config": cfg.to_dict(),
+                           "loss_state": {"actor." + k: v for k, v in actor.state_dict().items()}})
+    loaded = load_policy(path).net.lang_norm
+    assert torch.equal(loaded.W_LL, net.lang_norm.W_LL) and torch.equal(loaded.mean_L, net.lang_norm.mean_L)
