@@ -182,7 +182,8 @@ def summarize(episodes: list[dict]) -> dict:
 def condition_separation(policy, instructions: list[str]) -> dict | None:
     """How much of the difference between two instructions survives into the encoders' FiLM condition: the relative
     difference ``|a - b| / mean(|a|, |b|)`` of the sentence embeddings, of ``cond = MLP(lang, proprio)`` and of the
-    coarse encoder's FiLM parameters, for the first two instructions (proprio: open gripper at time -1)."""
+    coarse encoder's FiLM parameters, for the first two instructions (proprio: open gripper at time -1); with
+    ``lang_norm="whiten"`` also of the whitened embedding the layers read."""
     nets = [m for m in policy.modules() if isinstance(m, NSactorNet)]
     prepare = [m for m in policy.modules() if isinstance(m, PrepareInputs) and m.language_encoder is not None]
     if len(instructions) < 2 or not nets or not prepare or getattr(nets[0], "cond", None) is None:
@@ -190,12 +191,15 @@ def condition_separation(policy, instructions: list[str]) -> dict | None:
     net, enc = nets[0], prepare[0].language_encoder
     lang = torch.as_tensor(enc.encode(list(instructions[:2]))).float()
     proprio = torch.tensor([[1.0, 0.04, 0.04, -1.0]]).expand(2, 4)
-    cond = net.cond(torch.cat([lang, proprio], dim=-1))
+    normed = net.lang_norm(lang) if net.cfg.lang_norm == "whiten" else None  # what the layers read
 
     def rel(x):
         return round(float((x[0] - x[1]).norm() / (0.5 * (x[0].norm() + x[1].norm())).clamp_min(1e-12)), 3)
 
+    cond = net.cond(torch.cat([lang if normed is None else normed, proprio], dim=-1))
     out = {"instructions": list(instructions[:2]), "embedding": rel(lang), "condition": rel(cond)}
+    if normed is not None:
+        out["whitened"] = rel(normed)
     if getattr(net.encoder, "film", None) is not None:
         out["film"] = rel(net.encoder.film(cond))
     return out

@@ -43,10 +43,12 @@ from nsactor.agents.training import (
     save_training_checkpoint,
     train_step,
     training_instructions,
+    variations_per_scene,
 )
 from nsactor.envs import resolve_tasks
 from nsactor.envs.data import EvalConfig, evaluate_policy, load_demos
 from nsactor.envs.data.io import atomic_write_json
+from nsactor.envs.registry import get_task_class
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
@@ -55,6 +57,12 @@ def make_buffer(cfg: DictConfig, tasks: list[str], settings: dict):
     """Training split (first ``demos_per_task`` demos, augmented batches) and validation split (the next
     ``val_demos``, keyframes only, unaugmented)."""
     n, v = int(cfg.demos_per_task), int(cfg.val_demos)
+    for task in tasks if v else ():  # else the first held-out demo shares the last training demo's scene
+        m = max(1, min(variations_per_scene(cfg.data), get_task_class(task).num_variations))  # as paired_scene
+        if n % m:
+            raise ValueError(f"demos_per_task ({n}) must be a multiple of {task}'s {m} variations per scene "
+                             f"(data.variations_per_scene) when val_demos ({v}) > 0, so that no held-out demo "
+                             f"shares a training scene")
     root = make_dataset(cfg.data, tasks, n + v, int(cfg.data.seed), progress=cfg.progress, settings=settings)
     train = dataset_for_training(root, cfg.train, int(cfg.seed), demos_per_task=n)
     train_rows = load_demos(root, tasks=tasks, keyframes_only=True, episodes=range(n), verify=False)

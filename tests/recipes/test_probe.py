@@ -39,3 +39,12 @@ def test_probe_writes_the_documented_json(tmp_path):
 def test_probe_refuses_a_non_positive_budget(tmp_path):
     proc = _probe(tmp_path, minutes="0")
     assert proc.returncode != 0 and "minutes must be > 0, got 0" in proc.stderr
+
+
+def test_probe_refuses_held_out_demos_that_would_share_a_paired_training_scene(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, "recipes/probe.py", "tasks=[turn_tap]", "minutes=0.05", f"out={tmp_path / 'p.json'}",
+         f"data.root={tmp_path / 'data'}", "demos_per_task=3", "val_demos=1", "data.variations_per_scene=2",
+         "progress=false"], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert proc.returncode != 0 and "demos_per_task (3) must be a multiple of turn_tap's 2" in proc.stderr
+    assert not (tmp_path / "data").exists()  # refused before anything was collected
