@@ -110,7 +110,8 @@ def test_smoke_full_pipeline_with_reports_and_rerun(tmp_path, data_dir):
 def test_killed_training_resumes_where_it_stopped(tmp_path, data_dir):
     out = tmp_path / "run"
     args = [TASKS, *SMALL, f"data.dir={data_dir}", f"out={out}", "train.steps=60", "train.log_every=1",
-            "train.checkpoint_every=10", "train.eval_every=0", "eval.episodes_per_task=0", "train.lr=0.005"]
+            "train.checkpoint_every=10", "train.eval_every=0", "eval.episodes_per_task=0", "train.lr=0.005",
+            "+model.overrides.lang_norm=whiten"]  # the whitening's fitted buffers must come back on resume too
     proc = subprocess.Popen([sys.executable, "recipes/bc_multitask.py", *args], cwd=ROOT,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     last = out / "checkpoints" / "last.pt"
@@ -144,6 +145,12 @@ def test_killed_training_resumes_where_it_stopped(tmp_path, data_dir):
     _run([*args, "resume=true"])
     final = load_checkpoint(out / "checkpoints" / "final.pt")
     assert final["step"] == 60
+    def whitening(ck, name):
+        (value,) = [v for k, v in ck["loss_state"].items() if k.endswith("lang_norm." + name)]
+        return value
+
+    assert int(whitening(final, "fitted_on")) >= 2  # fitted on the tasks' instructions
+    assert torch.equal(whitening(final, "W_LL"), whitening(saved, "W_LL"))
     series = read_csv_logger(loss_csv)["train/loss"]
     steps = [k for k, _ in series]
     assert max(steps) == 60 and set(range(s + 1, 61)) <= set(steps)
