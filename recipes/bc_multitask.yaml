@@ -40,7 +40,9 @@ tokenizer:                    # -> nsactor.agents.training.make_tokenizer
 model:                        # -> nsactor.agents.training.model_config
   preset: cpu                 # cpu | paper
   predictor: var              # var (NSactor) | none (ablation)
-  overrides: {}               # nested NSactorConfig fields, e.g. +model.overrides.fine.half_size=0.2
+  overrides: {}               # nested NSactorConfig fields, e.g. +model.overrides.fine.half_size=0.2;
+                              # +model.overrides.lang_norm=whiten: the instruction embedding whitened over the
+                              # training vocabulary (experiments section 9: 30.8% with it, 29.0 +- 2.0 without; off)
 
 train:                        # -> the training loop
   steps: 10000                # at most this many steps (the cosine schedule runs over steps or minutes, whichever
