@@ -220,6 +220,7 @@ class NSactorConfig:
                              f"got {self.translation_decode!r}")
         if self.lang_norm not in LANG_NORMS:
             raise ValueError(f"lang_norm must be one of {LANG_NORMS}, got {self.lang_norm!r}")
+        self.lang_whitening_config()  # validates lang_whiten_shrink also while the whitening is off
         if self.token_temperature <= 0:
             raise ValueError(f"token_temperature must be > 0, got {self.token_temperature}")
         if not isinstance(self.cond_dim, int) or self.cond_dim < 0:

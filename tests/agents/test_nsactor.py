@@ -359,6 +359,8 @@ def test_whitened_language_separates_a_tasks_variations_and_survives_the_checkpo
         build_agent(NSactorConfig.cpu(lang_norm="whiten"), ds.semantic_labels)
     with pytest.raises(ValueError, match="lang_norm"):
         NSactorConfig.cpu(lang_norm="pca")
+    with pytest.raises(ValueError, match="shrink must be a number >= 0, got -0.5"):
+        NSactorConfig.cpu(lang_whiten_shrink=-0.5)
     path = tmp_path / "ck.pt"
     save_checkpoint(path, {"model_schema": MODEL_SCHEMA_VERSION, "model_config": cfg.to_dict(),
                            "loss_state": {"actor." + k: v for k, v in actor.state_dict().items()}})
