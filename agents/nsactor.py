@@ -525,12 +525,15 @@ class NSactorNet(nn.Module):
         idx = torch.floor((position_B3.float() - lo) / ((hi - lo) / d)).long().clamp(0, d - 1)
         return index_to_flat(idx, d)
 
+    def language(self, lang: torch.Tensor) -> torch.Tensor:
+        """The sentence embedding as the layers read it (``lang_norm``: raw or whitened)."""
+        return self.lang_norm(lang) if self.cfg.lang_norm == "whiten" else lang
+
     def forward(self, points: torch.Tensor, colors: torch.Tensor, lang: torch.Tensor, proprio: torch.Tensor,
                 target_position: torch.Tensor | None = None, current_rot_bins: torch.Tensor | None = None):
         cfg = self.cfg
         B = points.shape[0]
-        if cfg.lang_norm == "whiten":  # every reader of the instruction (FiLM condition, heads, transformer) sees it
-            lang = self.lang_norm(lang)
+        lang = self.language(lang)  # every reader of the instruction (FiLM condition, heads, transformer) sees it
         cond = self.cond(torch.cat([lang, proprio], dim=-1)) if cfg.cond_dim else None
         voxels = self.voxelizer(points, colors)
         v = self.encoder(voxels, cond)

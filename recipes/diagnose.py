@@ -191,15 +191,15 @@ def condition_separation(policy, instructions: list[str]) -> dict | None:
     net, enc = nets[0], prepare[0].language_encoder
     lang = torch.as_tensor(enc.encode(list(instructions[:2]))).float()
     proprio = torch.tensor([[1.0, 0.04, 0.04, -1.0]]).expand(2, 4)
-    normed = net.lang_norm(lang) if net.cfg.lang_norm == "whiten" else None  # what the layers read
+    read = net.language(lang)  # what the layers read
 
     def rel(x):
         return round(float((x[0] - x[1]).norm() / (0.5 * (x[0].norm() + x[1].norm())).clamp_min(1e-12)), 3)
 
-    cond = net.cond(torch.cat([lang if normed is None else normed, proprio], dim=-1))
+    cond = net.cond(torch.cat([read, proprio], dim=-1))
     out = {"instructions": list(instructions[:2]), "embedding": rel(lang), "condition": rel(cond)}
-    if normed is not None:
-        out["whitened"] = rel(normed)
+    if net.cfg.lang_norm == "whiten":
+        out["whitened"] = rel(read)
     if getattr(net.encoder, "film", None) is not None:
         out["film"] = rel(net.encoder.film(cond))
     return out

@@ -47,6 +47,7 @@ from nsactor.agents.training import (
 )
 from nsactor.envs import resolve_tasks
 from nsactor.envs.data import EvalConfig, evaluate_policy, load_demos
+from nsactor.envs.data.collection import demos_per_scene
 from nsactor.envs.data.io import atomic_write_json
 from nsactor.envs.registry import get_task_class
 from omegaconf import DictConfig, OmegaConf
@@ -58,7 +59,7 @@ def make_buffer(cfg: DictConfig, tasks: list[str], settings: dict):
     ``val_demos``, keyframes only, unaugmented)."""
     n, v = int(cfg.demos_per_task), int(cfg.val_demos)
     for task in tasks if v else ():  # else the first held-out demo shares the last training demo's scene
-        m = max(1, min(variations_per_scene(cfg.data), get_task_class(task).num_variations))  # as paired_scene
+        m = demos_per_scene(variations_per_scene(cfg.data), get_task_class(task).num_variations)
         if n % m:
             raise ValueError(f"demos_per_task ({n}) must be a multiple of {task}'s {m} variations per scene "
                              f"(data.variations_per_scene) when val_demos ({v}) > 0, so that no held-out demo "

@@ -71,11 +71,16 @@ class CollectionConfig:
             raise ValueError(f"variations_per_scene must be an int >= 1, got {self.variations_per_scene!r}")
 
 
+def demos_per_scene(variations_per_scene: int, num_variations: int) -> int:
+    """How many consecutive demos of a task share one scene: ``min(variations_per_scene, num_variations)``, >= 1."""
+    return max(1, min(int(variations_per_scene), int(num_variations)))
+
+
 def paired_scene(index: int, variations_per_scene: int, num_variations: int) -> tuple[int, int]:
     """Demo ``index`` of a task -> ``(scene index, variation offset)``: consecutive demos share a scene under
-    ``min(variations_per_scene, num_variations)`` variations (offsets 0, 1, ..), then the next scene follows; the
-    scene's seed is ``episode_seeds(seed, task, ..)[scene index]`` and the offset goes to ``Env.reset_scene``."""
-    m = max(1, min(int(variations_per_scene), int(num_variations)))
+    ``demos_per_scene(..)`` variations (offsets 0, 1, ..), then the next scene follows; the scene's seed is
+    ``episode_seeds(seed, task, ..)[scene index]`` and the offset goes to ``Env.reset_scene``."""
+    m = demos_per_scene(variations_per_scene, num_variations)
     return index // m, index % m
 
 
