@@ -51,6 +51,7 @@ from nsactor.modules.conventions import NUM_ROTATION_BINS, ROTATION_RESOLUTION_D
 from nsactor.modules.feature_field import FeatureField, FeatureFieldConfig, gather_pixels, sample_rays
 from nsactor.modules.language import VocabularyWhitening, VocabularyWhiteningConfig
 from nsactor.modules.next_scale_transformer import NextScaleTransformer, NextScaleTransformerConfig
+from nsactor.modules.proprio import ProprioEncoding, ProprioEncodingConfig
 from nsactor.modules.q_heads import (
     TRANSLATION_DECODES,
     QHeads,
@@ -148,6 +149,9 @@ class NSactorConfig:
             dataset's distinct instructions when the agent is built: every direction in which they differ at
             comparable scale, so a variation's word is not drowned by the task's sentence).
         lang_whiten_shrink: the whitening's ``eps / mean(eigenvalue)`` (0: full whitening).
+        time_octaves: Fourier features of the proprio's time input appended before any layer reads it
+            (:class:`~nsactor.modules.proprio.ProprioEncoding`; 0: off, PerAct's raw time only): the step of the task
+            as a code the FiLM condition and the heads can tell apart between consecutive keyframes.
         feat_dim: size of the 2D feature teacher's embedding regressed by the field.
         field: feature-field settings other than the sizes above.
         token_temperature: softmax temperature of the soft token embeddings.
@@ -183,6 +187,7 @@ class NSactorConfig:
     lang_dim: int = 384
     lang_norm: str = "none"
     lang_whiten_shrink: float = 0.1
+    time_octaves: int = 0
     feat_dim: int = 384
     condenser_hidden: int = 64
     condenser_reduced: int = 8
@@ -221,6 +226,7 @@ class NSactorConfig:
         if self.lang_norm not in LANG_NORMS:
             raise ValueError(f"lang_norm must be one of {LANG_NORMS}, got {self.lang_norm!r}")
         self.lang_whitening_config()  # validates lang_whiten_shrink also while the whitening is off
+        proprio = self.proprio_config()  # validates time_octaves
         if self.token_temperature <= 0:
             raise ValueError(f"token_temperature must be > 0, got {self.token_temperature}")
         if not isinstance(self.cond_dim, int) or self.cond_dim < 0:
@@ -230,7 +236,8 @@ class NSactorConfig:
         self.bounds = tuple(self.bounds)
         levels = (self.grid_size,) + ((self.fine.grid_size,) if self.fine.grid_size else ())
         # the heads' sizes are the model's, whatever a config file says
-        self.heads = replace(self.heads, in_channels=self.feature_channels, grid_sizes=levels, lang_dim=self.lang_dim)
+        self.heads = replace(self.heads, in_channels=self.feature_channels, grid_sizes=levels, lang_dim=self.lang_dim,
+                             proprio_dim=proprio.out_dim)
         VoxelizerConfig(grid_size=self.grid_size, bounds=self.bounds, features=self.voxel_features)  # validates
 
     @property
@@ -300,6 +307,10 @@ class NSactorConfig:
 
     def lang_whitening_config(self) -> VocabularyWhiteningConfig:
         return VocabularyWhiteningConfig(dim=self.lang_dim, shrink=float(self.lang_whiten_shrink))
+
+    def proprio_config(self) -> ProprioEncodingConfig:
+        # the env's low-dim state (PerAct: 4, time last); shapes of the raw input are checked by the encoding
+        return ProprioEncodingConfig(dim=K.PROPRIO_DIM, time_index=K.PROPRIO_DIM - 1, time_octaves=self.time_octaves)
 
     def unet_config(self, in_channels: int = 10) -> UNet3DConfig:
         return UNet3DConfig(in_channels=in_channels, channels=self.unet_channels, out_channels=self.feature_channels,
@@ -419,8 +430,9 @@ class NSactorNet(nn.Module):
         self.use_kv_cache = cfg.kv_cache  # inference with the KV cache (scale by scale), equal to teacher forcing
         if cfg.lang_norm == "whiten":
             self.lang_norm = VocabularyWhitening(cfg.lang_whitening_config())
+        self.proprio_enc = ProprioEncoding(cfg.proprio_config())
         if cfg.cond_dim:
-            self.cond = nn.Sequential(nn.Linear(cfg.lang_dim + 4, cfg.cond_dim), nn.SiLU(),
+            self.cond = nn.Sequential(nn.Linear(cfg.lang_dim + cfg.proprio_config().out_dim, cfg.cond_dim), nn.SiLU(),
                                       nn.Linear(cfg.cond_dim, cfg.cond_dim))
         self.voxelizer = Voxelizer(cfg.voxelizer_config(0))
         self.encoder = UNet3D(cfg.unet_config())
@@ -534,6 +546,7 @@ class NSactorNet(nn.Module):
         cfg = self.cfg
         B = points.shape[0]
         lang = self.language(lang)  # every reader of the instruction (FiLM condition, heads, transformer) sees it
+        proprio = self.proprio_enc(proprio)  # and every reader of the proprio (condition, heads) its encoding
         cond = self.cond(torch.cat([lang, proprio], dim=-1)) if cfg.cond_dim else None
         voxels = self.voxelizer(points, colors)
         v = self.encoder(voxels, cond)

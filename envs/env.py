@@ -34,8 +34,7 @@ _CAMERA_MJCF_NAME = {"wrist": ROBOT_PREFIX + NAMES.wrist_camera}
 # Distal robot geoms checked by the collision-aware planner (the proximal links cannot reach the table).
 _ROBOT_COLLISION_BODIES = ("link5", "link6", "link7", "hand", "left_finger", "right_finger")
 _SCALAR_JOINTS = (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE))
-# PerAct proprio: gripper_open, two finger positions, time.
-PROPRIO_DIM = 4
+PROPRIO_DIM = K.PROPRIO_DIM  # PerAct proprio: gripper_open, two finger positions, time
 
 
 class _KeepSubclass(type(BoundedContinuous)):

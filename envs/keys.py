@@ -27,6 +27,7 @@ NERF = "nerf"                # nested composite: (NERF, RGB) [V,H,W,3], (NERF, D
 
 # --- observation: robot and task -----------------------------------------------------------
 PROPRIO = "proprio"          # float32 [4] (PerAct low-dim): gripper_open, left/right finger (m), time in [-1, 1]
+PROPRIO_DIM = 4              # its size; the time is the last entry
 EE_POSE = "ee_pose"          # float32 [7]: TCP position xyz + quaternion wxyz
 JOINT_POSITIONS = "joint_positions"  # float32 [7]: arm joint angles (rad)
 INSTRUCTION = "instruction"  # NonTensorData str (the first RLBench template of the variation by default)
