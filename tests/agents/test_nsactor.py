@@ -366,3 +366,28 @@ def test_whitened_language_separates_a_tasks_variations_and_survives_the_checkpo
                            "loss_state": {"actor." + k: v for k, v in actor.state_dict().items()}})
     loaded = load_policy(path).net.lang_norm
     assert torch.equal(loaded.W_LL, net.lang_norm.W_LL) and torch.equal(loaded.mean_L, net.lang_norm.mean_L)
+
+
+def test_time_octaves_feed_the_condition_and_heads_and_round_trip(demos, encoder):
+    batch, ds = _batch(demos, encoder, n=2)
+    cfg, actor, loss = _agent(encoder, ds, time_octaves=4)
+    assert cfg.heads.proprio_dim == 4 + 8 and NSactorConfig.from_dict(cfg.to_dict()) == cfg
+    assert NSactorConfig.from_dict({k: v for k, v in NSactorConfig.cpu().to_dict().items()
+                                    if k != "time_octaves"}).heads.proprio_dim == 4  # older checkpoints: raw time
+    out = loss(batch)
+    (out[A.LOSS_TRANS] + out[A.LOSS_ROT]).backward()
+    # the heads read the code (the FiLM layers start at zero, so the condition gets its gradient later)
+    assert torch.isfinite(out[A.LOSS_TRANS]) and actor.net.heads.mlp[0].weight.grad[:, -8:].abs().sum() > 0
+    # the FiLM condition of two consecutive keyframes (time 1 and 1 - 2/24) differs more with the code than without
+    lang = torch.zeros(2, cfg.lang_dim)
+    prop = torch.tensor([[0.0, 0.01, 0.01, 1.0], [0.0, 0.01, 0.01, 1.0 - 2 / 24]])
+
+    def gap(net):
+        with torch.no_grad():
+            c = net.cond(torch.cat([lang, net.proprio_enc(prop)], -1))
+        return float((c[0] - c[1]).norm())
+
+    _, raw, _ = _agent(encoder, ds)
+    assert gap(actor.net) > 3 * gap(raw.net)
+    with pytest.raises(ValueError, match="time_octaves must be an int in"):
+        NSactorConfig.cpu(time_octaves=-2)
