@@ -180,7 +180,9 @@ class DemoDataset:
         self.sampler, self.augmentation = sampler, augmentation
 
     def __len__(self) -> int:
-        return self.meta.committed_rows
+        # the rows selected (tasks, keyframes, episodes), not the folder's: a folder may hold more demos than a run
+        # trains on (a 20-demo run's folder opened for 10, a probe's held-out demos)
+        return len(self.data)
 
     def instruction(self, instruction_id: int) -> str:
         return self.instructions[int(instruction_id)]

@@ -54,6 +54,10 @@ def test_instructions_round_trip_for_every_row(dataset):
         env[ep.task].reset_scene(ep.seed)
         assert env[ep.task].instruction == ep.instruction  # the string the env gave for that scene
     assert len(set(ds.instructions)) == len(ds.instructions)
+    assert len(ds) == meta.committed_rows
+    # a selection's length is its own rows' (the recipes print it as the rows trained on)
+    first = load_demos(dataset, task_uniform=False, episodes=range(1), tasks=TASKS[:1])
+    assert len(first) == len(first.data) == sum(e.rows for e in meta.episodes if e.index == 0 and e.task == TASKS[0])
     # a sampled batch maps back to real strings
     batch = load_demos(dataset, batch_size=16, seed=0).sample()
     assert all(isinstance(ds.instruction(i), str) for i in batch[INSTRUCTION_ID].reshape(-1).tolist())
