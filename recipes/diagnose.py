@@ -11,6 +11,9 @@ every keyframe step ``k`` it is also run on the demo's *recorded* observation ``
 - the predictions against the demo's label ``k``: translation error (cm, and per world axis: a shelf's height shows in
   z) and worst-axis rotation error (deg) on the recorded and on the closed-loop observation, gripper and collision
   agreement;
+- the demo's label nearest the recorded prediction (``nearest_label_k``, ``nearest_label_cm``): a prediction more
+  than 4 cm off that lands nearer another keyframe's target is a step the policy confused with another (per task:
+  ``step_confused_fraction`` and the ``"k->j"`` pairs), which precision alone would not explain;
 - the recorded observation under the task's other instructions in the dataset (``instruction_swaps`` of them): how
   far the predicted translation moves (``instruction_swap_cm``; 0 cm: the scene alone decides, the instruction is
   ignored);
@@ -109,6 +112,7 @@ def diagnose_episode(policy, env, ds, ep, cfg: DictConfig, other_instructions: t
                 off_at, why = k, reason
         act = policy(obs)[K.ACTION]
         if k < len(rows):
+            labels_N3 = rows[K.ACTION][K.POSITION]
             rec = rows[k].clone()
             rec.set(K.INSTRUCTION, instruction)
             label = rec[K.ACTION].clone()
@@ -129,6 +133,9 @@ def diagnose_episode(policy, env, ds, ep, cfg: DictConfig, other_instructions: t
                 "depth_diff_cm": float(100 * (cam[K.DEPTH].float() - rcam[K.DEPTH].float()).abs().mean()),
                 "gripper_dist_cm": float(100 * (obs[K.EE_POSE][:3] - rec[K.EE_POSE][:3].float()).norm()),
                 "trans_err_recorded_cm": float(100 * (rec_act[K.POSITION] - label[K.POSITION]).norm()),
+                # the demo's label nearest the recorded prediction (its own: k): a miss landing on another step's
+                # target is a step confused, not an imprecise fit
+                **_nearest_label(rec_act[K.POSITION], labels_N3),
                 "trans_err_closed_cm": float(100 * (act[K.POSITION] - label[K.POSITION]).norm()),
                 # per world axis (z: heights, e.g. a shelf's): which direction the miss has
                 "trans_err_recorded_xyz_cm": _cm_xyz(rec_act[K.POSITION] - label[K.POSITION]),
@@ -172,6 +179,9 @@ def summarize(episodes: list[dict]) -> dict:
             # the recorded observations under another instruction of the task (the dataset's): mean move of the
             # translation, and the fraction of (keyframe, instruction) pairs where it moved less than 1 cm
             **_swap_summary([s for s in paired if "instruction_swap_cm" in s]),
+            # the recorded keyframes whose prediction is > CONFUSION_CM off and nearest another step's label
+            # ("k->j": keyframe k predicted at step j's target)
+            **_confusion_summary(paired),
             "first_step_trans_err_closed_cm": mean("trans_err_closed_cm", first_steps),
             "gripper_dist_cm": mean("gripper_dist_cm"),
         }
@@ -196,13 +206,33 @@ def condition_separation(policy, instructions: list[str]) -> dict | None:
     def rel(x):
         return round(float((x[0] - x[1]).norm() / (0.5 * (x[0].norm() + x[1].norm())).clamp_min(1e-12)), 3)
 
-    cond = net.cond(torch.cat([read, proprio], dim=-1))
+    cond = net.cond(torch.cat([read, net.proprio_enc(proprio)], dim=-1))  # with the time code, if the model has one
     out = {"instructions": list(instructions[:2]), "embedding": rel(lang), "condition": rel(cond)}
     if net.cfg.lang_norm == "whiten":
         out["whitened"] = rel(read)
     if getattr(net.encoder, "film", None) is not None:
         out["film"] = rel(net.encoder.film(cond))
     return out
+
+
+def _nearest_label(position_3: torch.Tensor, labels_N3: torch.Tensor) -> dict:
+    dist_N = 100.0 * (labels_N3.float() - position_3.float()).norm(dim=-1)
+    j = int(dist_N.argmin())
+    return {"nearest_label_k": j, "nearest_label_cm": round(float(dist_N[j]), 2)}
+
+
+# a recorded prediction this far (cm) from its own label, and nearer another keyframe's label of the same demo, counts
+# as a confused step (4 cm: more than one fine voxel's diagonal, 2 cm voxels; measured misses are 20-40 cm)
+CONFUSION_CM = 4.0
+
+
+def _confusion_summary(steps: list[dict]) -> dict:
+    rec = [s for s in steps if "nearest_label_k" in s]
+    if not rec:
+        return {}
+    confused = [s for s in rec if s["trans_err_recorded_cm"] > CONFUSION_CM and s["nearest_label_k"] != s["k"]]
+    return {"step_confused_fraction": round(len(confused) / len(rec), 3),
+            "step_confused": sorted(f"{s['k']}->{s['nearest_label_k']}" for s in confused)}
 
 
 def _swap_summary(steps: list[dict]) -> dict:
@@ -271,7 +301,9 @@ def main(cfg: DictConfig) -> None:
               f"vs closed loop {s['trans_err_closed_cm']} cm; off plan at steps {s['off_plan']} "
               f"({s['off_plan_because']})" + (f"; another instruction moves it {s['instruction_swap_cm']} cm, < 1 cm "
                                               f"in {100 * s['instruction_ignored_fraction']:.0f}% of keyframes"
-                                              if "instruction_swap_cm" in s else ""))
+                                              if "instruction_swap_cm" in s else "")
+              + (f"; {100 * s['step_confused_fraction']:.0f}% of keyframes predicted at another step's target"
+                 if "step_confused_fraction" in s else ""))
 
 
 if __name__ == "__main__":

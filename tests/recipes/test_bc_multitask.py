@@ -69,6 +69,13 @@ def test_smoke_full_pipeline_with_reports_and_rerun(tmp_path, data_dir):
                                                      "trans_err_closed_cm"}
     assert (tmp_path / "diag" / "diagnose.png").stat().st_size > 1000
     assert len(first["trans_err_closed_xyz_cm"]) == 3
+    # the demo label nearest each recorded prediction, and the per-task share of steps predicted at another's target
+    rec_steps = [s for s in ep["steps"] if "trans_err_recorded_cm" in s]
+    assert all(0 <= s["nearest_label_k"] < ep["demo_keyframes"] and s["nearest_label_cm"] <= s["trans_err_recorded_cm"]
+               + 0.01 for s in rec_steps)
+    confused = report["tasks"]["slide_block_to_color_target"]["step_confused_fraction"]
+    assert abs(confused - sum(s["trans_err_recorded_cm"] > 4 and s["nearest_label_k"] != s["k"]
+                              for s in rec_steps) / len(rec_steps)) < 1e-3
     # the paired slide demos hold two instructions: every recorded keyframe is also predicted under the other one
     assert all(len(s["instruction_swap_cm"]) == 1 and s["instruction_swap_cm"][0] >= 0 for s in ep["steps"]
                if "trans_err_recorded_cm" in s)
