@@ -14,9 +14,9 @@ every keyframe step ``k`` it is also run on the demo's *recorded* observation ``
 - the demo's label nearest the recorded prediction (``nearest_label_k``, ``nearest_label_cm``): a prediction more
   than 4 cm off that lands nearer another keyframe's target is a step the policy confused with another (per task:
   ``step_confused_fraction`` and the ``"k->j"`` pairs), which precision alone would not explain;
-- the recorded observation under the task's other instructions in the dataset (``instruction_swaps`` of them): how
-  far the predicted translation moves (``instruction_swap_cm``; 0 cm: the scene alone decides, the instruction is
-  ignored);
+- the recorded observation under the task's other instructions in the training demos (``instruction_swaps`` of
+  them): how far the predicted translation moves (``instruction_swap_cm``; 0 cm: the scene alone decides, the
+  instruction is ignored);
 - per task, ``condition_separation``: the relative difference of two of its instructions' sentence embeddings, of
   the FiLM condition ``MLP(lang, proprio)`` made from them and of the coarse encoder's FiLM parameters (how much of
   what tells the variations apart reaches the encoders);
@@ -64,6 +64,13 @@ def make_data(cfg: DictConfig, ckpt: dict, tasks: list[str]):
         n = int(run_cfg["demos_per_task"]) + int(run_cfg.get("val_demos", 0))
         root = dataset_dir(data, resolve_tasks(run_cfg["tasks"]), n, int(data.seed), settings)
     return load_demos(root, tasks=tasks, keyframes_only=True, verify=False)
+
+
+def training_demos(episodes, demos_per_task: int) -> list:
+    """The expert demos a run trained on: the first ``demos_per_task`` per task (a folder may hold more: a 20-demo
+    run's folder reused by a 10-demo one, a probe's held-out demos), so the instruction swaps use only its
+    vocabulary."""
+    return [e for e in episodes if e.source == "expert" and e.index < demos_per_task]
 
 
 def _rot_err(a_q: torch.Tensor, b_q: torch.Tensor) -> float:
@@ -274,13 +281,13 @@ def main(cfg: DictConfig) -> None:
     policy = load_policy(str(cfg.checkpoint))
     data = run_cfg["data"]
     episodes = []
-    instructions = {t: sorted({e.instruction for e in ds.meta.episodes if e.task == t}) for t in tasks}
+    trained = training_demos(ds.meta.episodes, int(run_cfg["demos_per_task"]))
+    instructions = {t: sorted({e.instruction for e in trained if e.task == t}) for t in tasks}
     for task in tasks:
         env = make_env(task, cameras=tuple(data["cameras"]), image_size=int(data["image_size"]), nerf_views=0,
                        max_keyframes=int(cfg.max_keyframes),
                        variations_per_scene=int(ds.meta.collection.get("variations_per_scene", 1)))
-        demos = sorted((e for e in ds.meta.episodes if e.task == task and e.source == "expert"),
-                       key=lambda e: e.index)[: int(cfg.episodes)]
+        demos = sorted((e for e in trained if e.task == task), key=lambda e: e.index)[: int(cfg.episodes)]
         for ep in demos:  # the task's other instructions in the dataset (at most instruction_swaps, in order)
             swaps = tuple(i for i in instructions[task] if i != ep.instruction)[: int(cfg.get("instruction_swaps", 3))]
             episodes.append(diagnose_episode(policy, env, ds, ep, cfg, swaps))

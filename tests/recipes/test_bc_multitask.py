@@ -207,3 +207,18 @@ def test_a_wall_clock_budget_stops_early_and_the_report_states_the_steps_run(tmp
     assert run["minutes"] == pytest.approx(0.01)
     text = (out / "results.md").read_text()
     assert f"{run['steps']} training steps" in text and "100000 training steps" not in text
+
+
+def test_diagnose_uses_only_the_demos_the_run_trained_on():
+    """A folder may hold more demos than the run trained on (a 20-demo run's folder reused by a 10-demo run): the
+    diagnosis, and the instructions it swaps in, come from the first ``demos_per_task`` expert demos only."""
+    import importlib.util
+    from types import SimpleNamespace as E
+
+    spec = importlib.util.spec_from_file_location("diagnose_recipe", ROOT / "recipes" / "diagnose.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    eps = [E(task="t", index=i, source="expert", instruction=f"v{i % 3}") for i in range(4)]
+    eps += [E(task="t", index=0, source="dagger", instruction="v9")]
+    kept = mod.training_demos(eps, 2)
+    assert [e.index for e in kept] == [0, 1] and {e.instruction for e in kept} == {"v0", "v1"}
