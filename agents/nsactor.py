@@ -258,8 +258,8 @@ class NSactorConfig:
         """Sized for a 2-core CPU (``docs/experiments.md`` measures every choice): a coarse-to-fine translation
         cascade of two 16^3 levels (6.25 cm coarse voxels; a 0.32 m fine cube of 2 cm voxels around the coarse
         choice), C = 16, FiLM-conditioned encoders, heads reading the fine features at the chosen voxel, both levels
-        average-pooled to 4^3 cells and the gripper's current rotation, a 16x16 condensed map with a 4-scale
-        tokenizer (85 tokens), and the rendering loss off (``field.lambda_recon = 0``)."""
+        average-pooled to 4^3 cells and the gripper's current rotation, the time input's 4-octave code, a 16x16
+        condensed map with a 4-scale tokenizer (85 tokens), and the rendering loss off (``field.lambda_recon = 0``)."""
         # the bird's-eye map has the coarse grid's 16x16 cells (a 32x32 map cost 34 ms more per step, measured)
         vq = VQVAEConfig(vocab_size=256, z_channels=16, ch=16, ch_mult=(1, 2), num_res_blocks=1,
                          patch_nums=(1, 2, 4, 8), image_size=16, norm_groups=8, using_sa=False, using_mid_sa=True)
@@ -279,7 +279,11 @@ class NSactorConfig:
                    # without it (docs/experiments.md D5)
                    heads=QHeadsConfig(hidden=256, trans_hidden=16, pool="local", spatial_pool=4,
                                       current_rotation=True),
-                   condenser_hidden=32, condenser_reduced=2, field=fld, kv_cache=False)
+                   condenser_hidden=32, condenser_reduced=2, field=fld, kv_cache=False,
+                   # time_octaves=4: the step of the task as a code (modules/proprio.py); a policy without it
+                   # predicted 3-30% of its own training keyframes at another step's target, and the ten-task default
+                   # rose from 29.0 +- 2.0% (two seeds) to 39.2% (docs/experiments.md section 10)
+                   time_octaves=4)
         return replace(base, **overrides)
 
     @classmethod

@@ -352,7 +352,7 @@ def test_whitened_language_separates_a_tasks_variations_and_survives_the_checkpo
         net = actor.net
         with torch.no_grad():
             lang = net.lang_norm(E) if norm == "whiten" else E
-            sep[norm] = rel(net.cond(torch.cat([lang, prop], -1)))
+            sep[norm] = rel(net.cond(torch.cat([lang, net.proprio_enc(prop)], -1)))
     # at initialization the FiLM condition of the two taps differs several times more once whitened
     assert int(net.lang_norm.fitted_on) == len(set(vocab + pair)) and sep["whiten"] > 3 * sep["none"], sep
     with pytest.raises(ValueError, match="training instructions"):
@@ -370,7 +370,8 @@ def test_whitened_language_separates_a_tasks_variations_and_survives_the_checkpo
 
 def test_time_octaves_feed_the_condition_and_heads_and_round_trip(demos, encoder):
     batch, ds = _batch(demos, encoder, n=2)
-    cfg, actor, loss = _agent(encoder, ds, time_octaves=4)
+    cfg, actor, loss = _agent(encoder, ds)
+    assert cfg.time_octaves == 4 and NSactorConfig.paper().time_octaves == 0  # the cpu preset's default
     assert cfg.heads.proprio_dim == 4 + 8 and NSactorConfig.from_dict(cfg.to_dict()) == cfg
     assert NSactorConfig.from_dict({k: v for k, v in NSactorConfig.cpu().to_dict().items()
                                     if k != "time_octaves"}).heads.proprio_dim == 4  # older checkpoints: raw time
@@ -387,7 +388,7 @@ def test_time_octaves_feed_the_condition_and_heads_and_round_trip(demos, encoder
             c = net.cond(torch.cat([lang, net.proprio_enc(prop)], -1))
         return float((c[0] - c[1]).norm())
 
-    _, raw, _ = _agent(encoder, ds)
+    _, raw, _ = _agent(encoder, ds, time_octaves=0)
     assert gap(actor.net) > 3 * gap(raw.net)
     with pytest.raises(ValueError, match="time_octaves must be an int in"):
         NSactorConfig.cpu(time_octaves=-2)
