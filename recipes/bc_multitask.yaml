@@ -42,7 +42,9 @@ model:                        # -> nsactor.agents.training.model_config
   predictor: var              # var (NSactor) | none (ablation)
   overrides: {}               # nested NSactorConfig fields, e.g. +model.overrides.fine.half_size=0.2;
                               # +model.overrides.lang_norm=whiten: the instruction embedding whitened over the
-                              # training vocabulary (experiments section 9: 30.8% with it, 29.0 +- 2.0 without; off)
+                              # training vocabulary (experiments section 9: 30.8% with it, 29.0 +- 2.0 without; off);
+                              # +model.overrides.time_octaves=0: PerAct's raw time input only (the cpu preset codes it
+                              # in 4 octaves since 34cd43d: 39.2% against 29.0 +- 2.0, experiments section 10)
 
 train:                        # -> the training loop
   steps: 10000                # at most this many steps (the cosine schedule runs over steps or minutes, whichever
