@@ -281,8 +281,8 @@ class NSactorConfig:
                                       current_rotation=True),
                    condenser_hidden=32, condenser_reduced=2, field=fld, kv_cache=False,
                    # time_octaves=4: the step of the task as a code (modules/proprio.py); a policy without it
-                   # predicted 3-30% of its own training keyframes at another step's target, and the ten-task default
-                   # rose from 29.0 +- 2.0% (two seeds) to 39.2% (docs/experiments.md section 10)
+                   # predicted up to 30% of a task's own training keyframes at another step's target, and the ten-task
+                   # default rose from 29.0 +- 2.0% to 38.6 +- 0.8% (two seeds each; docs/experiments.md section 10)
                    time_octaves=4)
         return replace(base, **overrides)
 

@@ -5,7 +5,7 @@ budget ``K`` (25 here, as in RLBench evaluation), so two consecutive keyframes d
 the four inputs next to a 384-d sentence embedding. Several tasks return to nearly the same observation at different
 steps (sweep: the broom held at the grasp and lifted 5 cm above it; put_item_in_drawer: the arm at its home pose
 before opening, before picking and before placing), and there the time is all that tells the steps apart. A ten-task
-policy misses exactly those keyframes on its own training observations by 20-40 cm, the distance to another step's
+policy without the code missed such keyframes on its own training observations by 20-40 cm, landing on another step's
 target (``docs/experiments.md`` section 10). Appending ``sin(2^j pi t), cos(2^j pi t)`` for ``j < octaves`` turns the
 0.083 step into phase steps of up to ``2^(octaves-1) * 0.26`` rad (2.1 rad at 4 octaves): a binary-like code of the
 step that the first linear layer separates at once. The raw ``t`` stays in place, so an encoding with 0 octaves is the
