@@ -436,7 +436,7 @@ class NSactorNet(nn.Module):
             self.lang_norm = VocabularyWhitening(cfg.lang_whitening_config())
         self.proprio_enc = ProprioEncoding(cfg.proprio_config())
         if cfg.cond_dim:
-            self.cond = nn.Sequential(nn.Linear(cfg.lang_dim + cfg.proprio_config().out_dim, cfg.cond_dim), nn.SiLU(),
+            self.cond = nn.Sequential(nn.Linear(cfg.lang_dim + self.proprio_enc.cfg.out_dim, cfg.cond_dim), nn.SiLU(),
                                       nn.Linear(cfg.cond_dim, cfg.cond_dim))
         self.voxelizer = Voxelizer(cfg.voxelizer_config(0))
         self.encoder = UNet3D(cfg.unet_config())

@@ -34,7 +34,6 @@ _CAMERA_MJCF_NAME = {"wrist": ROBOT_PREFIX + NAMES.wrist_camera}
 # Distal robot geoms checked by the collision-aware planner (the proximal links cannot reach the table).
 _ROBOT_COLLISION_BODIES = ("link5", "link6", "link7", "hand", "left_finger", "right_finger")
 _SCALAR_JOINTS = (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE))
-PROPRIO_DIM = K.PROPRIO_DIM  # PerAct proprio: gripper_open, two finger positions, time
 
 
 class _KeepSubclass(type(BoundedContinuous)):
@@ -245,7 +244,7 @@ class PandaKeyframeEnv(EnvBase):
             )
         obs = {
             K.CAMERAS: Composite(cams),
-            K.PROPRIO: Unbounded(shape=(PROPRIO_DIM,), dtype=torch.float32),
+            K.PROPRIO: Unbounded(shape=(K.PROPRIO_DIM,), dtype=torch.float32),
             K.EE_POSE: Unbounded(shape=(7,), dtype=torch.float32),
             K.JOINT_POSITIONS: Unbounded(shape=(7,), dtype=torch.float32),
             K.INSTRUCTION: NonTensor(shape=(), example_data="instruction"),

@@ -106,6 +106,7 @@ def diagnose_episode(policy, env, ds, ep, cfg: DictConfig, other_instructions: t
     refs = reference_states(env, ep.seed, offset)
     td = env.reset(TensorDict({K.EPISODE_SEED: torch.tensor([ep.seed]), K.VARIATION_OFFSET: torch.tensor([offset])},
                               batch_size=[]))
+    labels_N3 = rows[K.ACTION][K.POSITION]  # every keyframe's label: which one a recorded prediction lands nearest
     steps, off_at, why = [], None, None
     success = False
     for k in range(int(cfg.max_keyframes)):
@@ -119,7 +120,6 @@ def diagnose_episode(policy, env, ds, ep, cfg: DictConfig, other_instructions: t
                 off_at, why = k, reason
         act = policy(obs)[K.ACTION]
         if k < len(rows):
-            labels_N3 = rows[K.ACTION][K.POSITION]
             rec = rows[k].clone()
             rec.set(K.INSTRUCTION, instruction)
             label = rec[K.ACTION].clone()
