@@ -47,7 +47,8 @@ model:                        # -> nsactor.agents.training.model_config
                               # in 4 octaves since 34cd43d: 39.2% against 29.0 +- 2.0, experiments section 10)
 
 train:                        # -> the training loop
-  steps: 10000                # at most this many steps (the cosine schedule runs over steps or minutes, whichever
+  steps: 14000                # 10000 before 2026-12-21: 14k reached 42.4 / 40.8% (seeds 0 / 1) against 39.2 / 38.0%
+                              # (experiments section 11); at most this many steps (the cosine schedule runs over steps or minutes, whichever
   minutes: null               # runs out first); minutes: a wall-clock cap on the training loop (null: none);
                               # DAgger rounds and intermediate evaluations do not count against it
   batch_size: 8               # the global batch: split evenly over the processes of a distributed run
