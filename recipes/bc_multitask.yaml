@@ -44,12 +44,15 @@ model:                        # -> nsactor.agents.training.model_config
                               # +model.overrides.lang_norm=whiten: the instruction embedding whitened over the
                               # training vocabulary (experiments section 9: 30.8% with it, 29.0 +- 2.0 without; off);
                               # +model.overrides.time_octaves=0: PerAct's raw time input only (the cpu preset codes it
-                              # in 4 octaves since 34cd43d: 39.2% against 29.0 +- 2.0, experiments section 10)
+                              # in 4 octaves since 34cd43d: 38.6 +- 0.8% against 29.0 +- 2.0 at 10k steps, two
+                              # seeds each, experiments section 10)
 
 train:                        # -> the training loop
-  steps: 14000                # 10000 before 2026-12-21: 14k reached 42.4 / 40.8% (seeds 0 / 1) against 39.2 / 38.0%
-                              # (experiments section 11); at most this many steps (the cosine schedule runs over steps or minutes, whichever
-  minutes: null               # runs out first); minutes: a wall-clock cap on the training loop (null: none);
+  steps: 14000                # at most this many steps (the cosine schedule runs over steps or minutes, whichever
+                              # runs out first); 10000 before 1788f46: 14k reached 42.4 / 40.8% on seeds 0 / 1
+                              # against 39.2 / 38.0%, 42.0% on a fresh clone in 61.0 min (experiments section 11)
+  minutes: null               # a wall-clock cap on the training loop (null: none; e.g. 45 on a host slower than
+                              # ~200 ms per step, to keep the recipe within an hour);
                               # DAgger rounds and intermediate evaluations do not count against it
   batch_size: 8               # the global batch: split evenly over the processes of a distributed run
   distributed: false          # true under torchrun: DistributedDataParallel (gloo on CPU, nccl on CUDA)
