@@ -51,9 +51,11 @@ train:                        # -> the training loop
   steps: 14000                # at most this many steps (the cosine schedule runs over steps or minutes, whichever
                               # runs out first); 10000 before 1788f46: 14k reached 42.4 / 40.8% on seeds 0 / 1
                               # against 39.2 / 38.0%, 42.0% on a fresh clone in 61.0 min (experiments section 11)
-  minutes: null               # a wall-clock cap on the training loop (null: none; e.g. 45 on a host slower than
-                              # ~200 ms per step, to keep the recipe within an hour);
-                              # DAgger rounds and intermediate evaluations do not count against it
+  minutes: 48                 # a wall-clock cap on the training loop (null: none), so the recipe stays within an hour
+                              # on a slower host: the rest of the recipe took 9.6 min (demos, tokenizer, two
+                              # intermediate evaluations, the final one), and 14,000 steps at 220 ms take 51 min;
+                              # on a host at <= 205 ms per step the 14,000 steps end first. DAgger rounds and
+                              # intermediate evaluations do not count against it
   batch_size: 8               # the global batch: split evenly over the processes of a distributed run
   distributed: false          # true under torchrun: DistributedDataParallel (gloo on CPU, nccl on CUDA)
   device: cpu                 # cpu | cuda (cuda:LOCAL_RANK per process in a distributed run)
