@@ -63,7 +63,7 @@ def make_env_config(cfg: DictConfig, tasks: list[str], episodes: int) -> EvalCon
     eval_cfg, data_cfg = cfg.eval, cfg.data
     return EvalConfig(tasks=tasks, episodes_per_task=episodes, workers=int(eval_cfg.workers), seed=int(eval_cfg.seed),
                       max_keyframes=int(eval_cfg.max_keyframes), engine=str(eval_cfg.engine),
-                      ray_address=cfg.ray.address,
+                      ray_address=cfg.ray.address, progress=bool(cfg.progress),
                       env_kwargs=dict(cameras=tuple(data_cfg.cameras), image_size=int(data_cfg.image_size),
                                       nerf_views=0))
 

@@ -40,6 +40,7 @@ def test_smoke_full_pipeline_with_reports_and_rerun(tmp_path, data_dir):
                  "train.checkpoint_every=2", "train.eval_every=0", "eval.episodes_per_task=1", "eval.workers=2",
                  "eval.generalization_episodes=1", "rerun=save", "train.dagger.rounds=1",
                  "train.dagger.episodes_per_task=1", "train.dagger.start=0.5"])
+    assert "eval episodes" not in proc.stdout + proc.stderr  # progress=false reaches the evaluations too
     # one DAgger round at step 2: the policy's on-plan states with the expert's labels, appended and sampled
     run = json.loads((out / "run.json").read_text())
     (rnd,) = run["dagger"]["rounds"]
