@@ -72,6 +72,12 @@ class SE3AugmentationConfig:
     yaw_step_deg: float = 5.0
     bounds: tuple[float, ...] = SCENE_BOUNDS
     max_tries: int = 100
+    # Our experts canonicalize parallel-jaw yaws (``envs.sim.task.canonical_grasp``: of the two grasps pi apart about
+    # the tool axis, the one with tool x toward world +x), so a label's yaw never leaves (-90, 90) degrees. PerAct's
+    # augmentation turns the label with the scene and leaves it uncanonical: an augmented row at yaw 95 degrees
+    # looks like a real scene the expert labels at -85 (12.5% of rows under +-45 degrees for labels spread over the
+    # half circle). True: re-canonicalize the turned label, for the tasks whose every stored label is canonical.
+    canonical_yaw: bool = False
 
 
 class SE3Augmentation:
@@ -80,12 +86,16 @@ class SE3Augmentation:
     The perturbation ``T = Trans(p + t) Rz(yaw) Trans(-p)`` (``p`` the action position) is applied to camera and
     neural-field extrinsics (so back-projected point clouds move with it), the TCP pose and the action pose.
     Labels (rotation bins) are recomputed from the perturbed pose; a sample is retried while the perturbed action
-    leaves the bounds (after ``max_tries`` it is left unperturbed).
+    leaves the bounds (after ``max_tries`` it is left unperturbed). ``canonical_task_ids``: the tasks whose turned
+    action quaternion is flipped back to the canonical one of its symmetric pair (``SE3AugmentationConfig
+    .canonical_yaw``; the TCP pose, a measured state, is not flipped).
     """
 
-    def __init__(self, config: SE3AugmentationConfig | None = None, generator: torch.Generator | None = None):
+    def __init__(self, config: SE3AugmentationConfig | None = None, generator: torch.Generator | None = None,
+                 canonical_task_ids: torch.Tensor | None = None):
         self.config = config or SE3AugmentationConfig()
         self.generator = generator
+        self.canonical_task_ids = canonical_task_ids
 
     def perturbations(self, positions: np.ndarray) -> np.ndarray:
         """One 4x4 world transform per action position (batch ``[B, 3]`` -> ``[B, 4, 4]``)."""
@@ -125,6 +135,12 @@ class SE3Augmentation:
             return p2, q2
 
         p2, q2 = move_pose(batch[K.ACTION, K.POSITION].float(), batch[K.ACTION, K.QUATERNION])
+        if self.canonical_task_ids is not None and len(self.canonical_task_ids):
+            flip = torch.isin(batch[K.TASK_ID].reshape(-1), self.canonical_task_ids) & (tool_x_world_x(q2) < 0)
+            if bool(flip.any()):  # q * (0, 0, 0, 1): pi about the tool z axis, the same parallel-jaw grasp
+                w, x, y, z = q2[flip].unbind(-1)
+                f = torch.stack([-z, y, -x, w], dim=-1)
+                q2[flip] = torch.where(f[:, :1] < 0, -f, f)
         batch[K.ACTION, K.POSITION] = p2
         batch[K.ACTION, K.QUATERNION] = q2
         batch[K.ACTION, ROT_BINS] = torch.from_numpy(quat_to_discrete_euler(q2.double().numpy()))
@@ -137,6 +153,20 @@ class SE3Augmentation:
             batch[K.NERF, K.EXTRINSICS] = Tt[:, None] @ batch[K.NERF, K.EXTRINSICS]
         batch["se3_perturbation"] = Tt
         return batch
+
+
+def tool_x_world_x(q_wxyz: torch.Tensor) -> torch.Tensor:
+    """World-x component of the tool x axis of quaternions ``[..., 4]`` (wxyz): ``canonical_grasp`` keeps it >= 0."""
+    return 1.0 - 2.0 * (q_wxyz[..., 2] ** 2 + q_wxyz[..., 3] ** 2)
+
+
+def canonical_yaw_tasks(data: TensorDictBase, tol: float = 1e-4) -> torch.Tensor:
+    """The task ids whose every row's action quaternion is canonical (tool x toward world +x, within ``tol``): the
+    tasks an expert labelled with ``canonical_grasp``. Tasks with another convention (the drawer's yaw-split grasp,
+    the broom's) have rows on both sides and are left out."""
+    ids = data[K.TASK_ID].reshape(-1)
+    bad = tool_x_world_x(data[K.ACTION, K.QUATERNION].reshape(-1, 4).float()) < -tol
+    return torch.tensor(sorted(set(ids.tolist()) - set(ids[bad].tolist())), dtype=ids.dtype)
 
 
 class InstructionText:
@@ -276,7 +306,8 @@ def load_demos(root: str | os.PathLike, *, batch_size: int | None = None, task_u
     augmentation = None
     if se3_augmentation:
         cfg = se3_augmentation if isinstance(se3_augmentation, SE3AugmentationConfig) else None
-        augmentation = SE3Augmentation(cfg, generator)
+        canonical = canonical_yaw_tasks(data) if cfg is not None and cfg.canonical_yaw else None
+        augmentation = SE3Augmentation(cfg, generator, canonical)
     # every sample carries its instruction text, so a batch is a complete policy/loss input
     buffer = TensorDictReplayBuffer(storage=TensorStorage(data), sampler=sampler, batch_size=batch_size,
                                     transform=_Chain(InstructionText(instructions), augmentation),

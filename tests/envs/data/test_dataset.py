@@ -267,6 +267,46 @@ def test_se3_augmentation_keeps_labels_consistent_with_the_scene(dataset):
     torch.testing.assert_close(batch[K.CAMERAS, "front", K.EXTRINSICS], T @ ext0)
 
 
+def test_se3_canonical_yaw_flips_turned_labels_back_to_the_experts_convention(dataset):
+    """canonical_yaw: a label turned past +-90 degrees of yaw is flipped pi about the tool axis (the same parallel-jaw
+    grasp), so it is the canonical one the expert gives that scene; without it, some turned labels are not."""
+    from nsactor.envs.data import SE3AugmentationConfig
+    from nsactor.envs.data.sampling import canonical_yaw_tasks, tool_x_world_x
+    from nsactor.envs.geometry import quat_angle_deg, quat_multiply
+
+    plain = load_demos(dataset, task_uniform=False, se3_augmentation=True, keyframes_only=True, seed=1)
+    canon = load_demos(dataset, task_uniform=False, keyframes_only=True, seed=1,
+                       se3_augmentation=SE3AugmentationConfig(canonical_yaw=True))
+    data = plain.data
+    # both experts (phone, slide) label canonical grasps, so both tasks are in the set
+    assert sorted(canon.augmentation.canonical_task_ids.tolist()) == sorted(set(data[K.TASK_ID].reshape(-1).tolist()))
+    assert bool((tool_x_world_x(data[K.ACTION, K.QUATERNION]) >= -1e-4).all())
+    p = data[K.ACTION, K.POSITION].double().numpy()
+    for yaw_deg in (60.0, -60.0, 120.0):
+        c, s = np.cos(np.radians(yaw_deg)), np.sin(np.radians(yaw_deg))
+        T = np.tile(np.eye(4), (len(p), 1, 1))
+        T[:, :3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+        T[:, :3, 3] = p - p @ T[0, :3, :3].T  # about each action position, as the augmentation turns
+        turned = plain.augmentation.apply(data.clone(), T)[K.ACTION, K.QUATERNION]
+        fixed = canon.augmentation.apply(data.clone(), T)[K.ACTION, K.QUATERNION]
+        flipped = tool_x_world_x(turned) < 0
+        assert bool(flipped.any())  # the plain augmentation leaves uncanonical labels (what this option mends)
+        assert bool((tool_x_world_x(fixed) >= -1e-4).all())
+        angle = quat_angle_deg(turned.numpy(), fixed.numpy())
+        assert np.all(angle[~flipped.numpy()] < 1e-3)
+        assert np.all(np.abs(angle[flipped.numpy()] - 180.0) < 1e-2)
+        # the flip is pi about the tool z axis: the tool z (approach) axis is the same
+        pi_z = np.array([0.0, 0.0, 0.0, 1.0])
+        back = quat_multiply(fixed[flipped].numpy(), np.tile(pi_z, (int(flipped.sum()), 1)))
+        assert np.all(quat_angle_deg(back, turned[flipped].numpy()) < 1e-2)
+    # a task with a row on the other side of the convention (e.g. the drawer's yaw-split grasp) is left out
+    rows = TensorDict({K.TASK_ID: torch.tensor([[0], [0], [1], [1]]),
+                       K.ACTION: TensorDict({K.QUATERNION: torch.tensor(
+                           [[0.0, 1.0, 0.0, 0.0], [0.0, 0.9, 0.44, 0.0], [0.0, 1.0, 0.0, 0.0],
+                            [0.0, 0.0, 1.0, 0.0]])}, batch_size=[4])}, batch_size=[4])
+    assert canonical_yaw_tasks(rows).tolist() == [0]
+
+
 def test_writer_rejects_a_different_spec(dataset):
     with pytest.raises(DatasetError, match="use another folder"):
         DemoWriter(dataset, DatasetSpec(cameras=("front",), image_size=64, nerf_views=2, nerf_image_size=16), 10)
