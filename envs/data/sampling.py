@@ -162,8 +162,9 @@ def tool_x_world_x(q_wxyz: torch.Tensor) -> torch.Tensor:
 
 def canonical_yaw_tasks(data: TensorDictBase, tol: float = 1e-4) -> torch.Tensor:
     """The task ids whose every row's action quaternion is canonical (tool x toward world +x, within ``tol``): the
-    tasks an expert labelled with ``canonical_grasp``. Tasks with another convention (the drawer's yaw-split grasp,
-    the broom's) have rows on both sides and are left out."""
+    tasks an expert labelled with ``canonical_grasp``. A task with rows on the other side is left out: tap's turn
+    keyframes leave the half circle (measured: tool x down to -0.25 of world x), and flipping one would turn the
+    lever the other way; the drawer's grasp is left uncanonical by construction (``symmetric=False``)."""
     ids = data[K.TASK_ID].reshape(-1)
     bad = tool_x_world_x(data[K.ACTION, K.QUATERNION].reshape(-1, 4).float()) < -tol
     return torch.tensor(sorted(set(ids.tolist()) - set(ids[bad].tolist())), dtype=ids.dtype)
