@@ -71,6 +71,21 @@ def quat_multiply(a_wxyz, b_wxyz) -> np.ndarray:
     )
 
 
+def tool_x_world_x(q_wxyz) -> np.ndarray:
+    """World-x component of the tool x axis of orientations ``[..., 4]`` (wxyz): ``canonical_grasp`` keeps it >= 0."""
+    return quat_to_matrix(q_wxyz)[..., 0, 0]
+
+
+def canonical_grasp(q_wxyz) -> np.ndarray:
+    """Of the two gripper orientations that differ by pi about the tool axis (the same parallel-jaw grasp),
+    pick the one whose tool x axis points away from the robot (world x > 0 side), i.e. the one closer to the home
+    orientation. Experts use it so that the wrist never turns half a circle for a symmetric grasp (and the
+    rotation labels stay in one half of the yaw range); the SE(3) augmentation uses it to keep turned labels so."""
+    q = _np(q_wxyz)
+    flipped = quat_multiply(q, np.array([0.0, 0.0, 0.0, 1.0]))  # pi about tool z
+    return normalize_quaternion(np.where(tool_x_world_x(q)[..., None] < 0.0, flipped, q))
+
+
 def quat_angle_deg(a_wxyz, b_wxyz) -> np.ndarray:
     """Geodesic angle between two orientations, degrees in [0, 180]."""
     a = normalize_quaternion(a_wxyz)

@@ -50,8 +50,7 @@ train:
   weight_decay: 1.0e-6
   task_uniform: true
   se3_augmentation: true
-  se3_canonical_yaw: false    # true: an augmented label turned past +-90 deg of yaw flips to the
-                              # expert's canonical parallel-jaw grasp, for tasks whose labels all are (sampling.py)
+  se3_canonical_yaw: false    # bc_multitask.yaml documents it
   use_augmentation_frames: false  # PerAct demo-augmentation rows off: closed loop never sees them (experiments M1)
   log_every: 100
   dagger:                     # DAgger rounds at fractions of the wall-clock budget (bc_multitask.yaml documents it);

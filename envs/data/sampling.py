@@ -15,7 +15,15 @@ from torchrl.data import TensorDictReplayBuffer, TensorStorage
 from torchrl.data.replay_buffers.samplers import RandomSampler, Sampler
 
 from .. import keys as K
-from ..geometry import SCENE_BOUNDS, discrete_euler_to_quat, in_bounds, quat_multiply, quat_to_discrete_euler
+from ..geometry import (
+    SCENE_BOUNDS,
+    canonical_grasp,
+    discrete_euler_to_quat,
+    in_bounds,
+    quat_multiply,
+    quat_to_discrete_euler,
+    tool_x_world_x,
+)
 from ..keys import EPISODE_ID, INSTRUCTION_ID, IS_KEYFRAME, ROT_BINS
 from .storage import INSTRUCTIONS, METADATA, SEMANTICS, DatasetError, open_storage, read_metadata, task_ids
 
@@ -72,7 +80,7 @@ class SE3AugmentationConfig:
     yaw_step_deg: float = 5.0
     bounds: tuple[float, ...] = SCENE_BOUNDS
     max_tries: int = 100
-    # Our experts canonicalize parallel-jaw yaws (``envs.sim.task.canonical_grasp``: of the two grasps pi apart about
+    # Our experts canonicalize parallel-jaw yaws (``geometry.canonical_grasp``: of the two grasps pi apart about
     # the tool axis, the one with tool x toward world +x), so a label's yaw never leaves (-90, 90) degrees. PerAct's
     # augmentation turns the label with the scene and leaves it uncanonical: an augmented row at yaw 95 degrees
     # looks like a real scene the expert labels at -85 (12.5% of rows under +-45 degrees for labels spread over the
@@ -135,12 +143,9 @@ class SE3Augmentation:
             return p2, q2
 
         p2, q2 = move_pose(batch[K.ACTION, K.POSITION].float(), batch[K.ACTION, K.QUATERNION])
-        if self.canonical_task_ids is not None and len(self.canonical_task_ids):
-            flip = torch.isin(batch[K.TASK_ID].reshape(-1), self.canonical_task_ids) & (tool_x_world_x(q2) < 0)
-            if bool(flip.any()):  # q * (0, 0, 0, 1): pi about the tool z axis, the same parallel-jaw grasp
-                w, x, y, z = q2[flip].unbind(-1)
-                f = torch.stack([-z, y, -x, w], dim=-1)
-                q2[flip] = torch.where(f[:, :1] < 0, -f, f)
+        if self.canonical_task_ids is not None:
+            canon = torch.isin(batch[K.TASK_ID].reshape(-1), self.canonical_task_ids)
+            q2[canon] = torch.from_numpy(canonical_grasp(q2[canon])).float()
         batch[K.ACTION, K.POSITION] = p2
         batch[K.ACTION, K.QUATERNION] = q2
         batch[K.ACTION, ROT_BINS] = torch.from_numpy(quat_to_discrete_euler(q2.double().numpy()))
@@ -155,18 +160,13 @@ class SE3Augmentation:
         return batch
 
 
-def tool_x_world_x(q_wxyz: torch.Tensor) -> torch.Tensor:
-    """World-x component of the tool x axis of quaternions ``[..., 4]`` (wxyz): ``canonical_grasp`` keeps it >= 0."""
-    return 1.0 - 2.0 * (q_wxyz[..., 2] ** 2 + q_wxyz[..., 3] ** 2)
-
-
 def canonical_yaw_tasks(data: TensorDictBase, tol: float = 1e-4) -> torch.Tensor:
     """The task ids whose every row's action quaternion is canonical (tool x toward world +x, within ``tol``): the
     tasks an expert labelled with ``canonical_grasp``. A task with rows on the other side is left out: tap's turn
     keyframes leave the half circle (measured: tool x down to -0.25 of world x), and flipping one would turn the
     lever the other way; the drawer's grasp is left uncanonical by construction (``symmetric=False``)."""
     ids = data[K.TASK_ID].reshape(-1)
-    bad = tool_x_world_x(data[K.ACTION, K.QUATERNION].reshape(-1, 4).float()) < -tol
+    bad = torch.from_numpy(tool_x_world_x(data[K.ACTION, K.QUATERNION].reshape(-1, 4)) < -tol)
     return torch.tensor(sorted(set(ids.tolist()) - set(ids[bad].tolist())), dtype=ids.dtype)
 
 

@@ -19,7 +19,7 @@ from typing import ClassVar
 import numpy as np
 from dm_control import mjcf
 
-from ..geometry import euler_xyz_deg_to_quat, normalize_quaternion, quat_multiply, quat_to_matrix
+from ..geometry import canonical_grasp, euler_xyz_deg_to_quat, normalize_quaternion, quat_multiply, quat_to_matrix
 from .arena import TABLE_HEIGHT
 from .scene import Sim
 
@@ -134,14 +134,3 @@ class Task(abc.ABC):
         """TCP pointing straight down (tool z = -world z) with tool x at ``yaw`` (canonicalized)."""
         down = np.array([0.0, 1.0, 0.0, 0.0])  # rotation of pi about x: tool z -> -world z
         return canonical_grasp(quat_multiply(np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]), down))
-
-
-def canonical_grasp(quat_wxyz: np.ndarray) -> np.ndarray:
-    """Of the two gripper orientations that differ by pi about the tool axis (the same parallel-jaw grasp),
-    pick the one whose tool x axis points away from the robot (world x > 0 side), i.e. the one closer to the home
-    orientation. Experts use it so that the wrist never turns half a circle for a symmetric grasp (and the
-    rotation labels stay in one half of the yaw range)."""
-    rot = quat_to_matrix(quat_wxyz)
-    if rot[0, 0] < 0.0:  # tool x points back toward the robot: flip pi about tool z
-        return normalize_quaternion(quat_multiply(quat_wxyz, np.array([0.0, 0.0, 0.0, 1.0])))
-    return normalize_quaternion(quat_wxyz)

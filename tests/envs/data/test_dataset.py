@@ -271,8 +271,8 @@ def test_se3_canonical_yaw_flips_turned_labels_back_to_the_experts_convention(da
     """canonical_yaw: a label turned past +-90 degrees of yaw is flipped pi about the tool axis (the same parallel-jaw
     grasp), so it is the canonical one the expert gives that scene; without it, some turned labels are not."""
     from nsactor.envs.data import SE3AugmentationConfig
-    from nsactor.envs.data.sampling import canonical_yaw_tasks, tool_x_world_x
-    from nsactor.envs.geometry import quat_angle_deg, quat_multiply
+    from nsactor.envs.data.sampling import canonical_yaw_tasks
+    from nsactor.envs.geometry import quat_angle_deg, quat_multiply, tool_x_world_x
 
     plain = load_demos(dataset, task_uniform=False, se3_augmentation=True, keyframes_only=True, seed=1)
     canon = load_demos(dataset, task_uniform=False, keyframes_only=True, seed=1,
@@ -280,7 +280,7 @@ def test_se3_canonical_yaw_flips_turned_labels_back_to_the_experts_convention(da
     data = plain.data
     # both experts (phone, slide) label canonical grasps, so both tasks are in the set
     assert sorted(canon.augmentation.canonical_task_ids.tolist()) == sorted(set(data[K.TASK_ID].reshape(-1).tolist()))
-    assert bool((tool_x_world_x(data[K.ACTION, K.QUATERNION]) >= -1e-4).all())
+    assert np.all(tool_x_world_x(data[K.ACTION, K.QUATERNION]) >= -1e-4)
     p = data[K.ACTION, K.POSITION].double().numpy()
     for yaw_deg in (60.0, -60.0, 120.0):
         c, s = np.cos(np.radians(yaw_deg)), np.sin(np.radians(yaw_deg))
@@ -290,11 +290,11 @@ def test_se3_canonical_yaw_flips_turned_labels_back_to_the_experts_convention(da
         turned = plain.augmentation.apply(data.clone(), T)[K.ACTION, K.QUATERNION]
         fixed = canon.augmentation.apply(data.clone(), T)[K.ACTION, K.QUATERNION]
         flipped = tool_x_world_x(turned) < 0
-        assert bool(flipped.any())  # the plain augmentation leaves uncanonical labels (what this option mends)
-        assert bool((tool_x_world_x(fixed) >= -1e-4).all())
+        assert flipped.any()  # the plain augmentation leaves uncanonical labels (what this option mends)
+        assert np.all(tool_x_world_x(fixed) >= -1e-4)
         angle = quat_angle_deg(turned.numpy(), fixed.numpy())
-        assert np.all(angle[~flipped.numpy()] < 1e-3)
-        assert np.all(np.abs(angle[flipped.numpy()] - 180.0) < 1e-2)
+        assert np.all(angle[~flipped] < 1e-3)
+        assert np.all(np.abs(angle[flipped] - 180.0) < 1e-2)
         # the flip is pi about the tool z axis: the tool z (approach) axis is the same
         pi_z = np.array([0.0, 0.0, 0.0, 1.0])
         back = quat_multiply(fixed[flipped].numpy(), np.tile(pi_z, (int(flipped.sum()), 1)))
