@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from filelock import FileLock
 from tensordict import TensorDict
 from torchrl.envs.utils import step_mdp
 
@@ -474,12 +475,19 @@ def _collect(cfg: CollectionConfig, policy_factory, episode_fn) -> dict:
     if cfg.demos_per_task < 0 or cfg.workers < 1:
         raise ValueError(f"demos_per_task must be >= 0 and workers >= 1, got {cfg.demos_per_task}, {cfg.workers}")
     engine = EngineConfig(engine=cfg.engine, workers=cfg.workers, ray_address=cfg.ray_address, progress=cfg.progress)
-    run = CollectionRun(cfg)
-    if run.total == 0:
-        return run.close()
-    spec = WorkerSpec(tuple(cfg.tasks), env_kwargs_of(cfg), policy_factory,
-                      functools.partial(episode_fn, spec=run.spec))
-    return run.close(run_rollouts(spec, run, engine, on_start=run.prepare))
+    # One writer per dataset folder at a time: two recipes started together on the same folder (two probes of one
+    # task, say) both found it empty, both wrote into it, and the second one's reader saw a truncated file
+    # (measured). The second now waits here, then finds the first one's demos committed and collects only what is
+    # still missing. The lock file sits beside the folder, which may not exist yet.
+    lock = Path(f"{Path(cfg.out).resolve()}.lock")
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    with FileLock(lock):
+        run = CollectionRun(cfg)
+        if run.total == 0:
+            return run.close()
+        spec = WorkerSpec(tuple(cfg.tasks), env_kwargs_of(cfg), policy_factory,
+                          functools.partial(episode_fn, spec=run.spec))
+        return run.close(run_rollouts(spec, run, engine, on_start=run.prepare))
 
 
 def collect_demos(cfg: CollectionConfig) -> dict:

@@ -132,6 +132,31 @@ def test_killed_collection_resumes_to_exactly_the_requested_demos(tmp_path):
         assert _replay(ep.task, ep.seed, actions), f"stored demo {ep} does not replay to success"
 
 
+def test_a_second_collector_of_the_same_folder_waits_for_the_first(tmp_path):
+    """Two recipes started together on one folder both found it empty and both wrote into it (a reader then saw a
+    truncated file). A collector now holds ``<folder>.lock`` while it writes: one that finds it held waits, then
+    collects only what is still missing."""
+    import threading
+
+    from filelock import FileLock
+
+    out = tmp_path / "demos"
+    cfg = CollectionConfig(tasks=["phone_on_base"], demos_per_task=1, out=str(out), workers=1, seed=0,
+                           progress=False, **SMALL)
+    held = FileLock(f"{out.resolve()}.lock")
+    held.acquire()
+    stats = {}
+    thread = threading.Thread(target=lambda: stats.update(collect_demos(cfg)))
+    thread.start()
+    thread.join(timeout=3.0)
+    assert thread.is_alive() and not out.exists()  # waiting, nothing written
+    held.release()
+    thread.join(timeout=300)
+    assert not thread.is_alive() and stats["demos"] == 1
+    assert collect_demos(cfg)["demos"] == 0  # the next one finds the demo committed
+    assert read_metadata(out).to_json()["demos_per_task"] == {"phone_on_base": 1}
+
+
 def _copy(src, tmp_path):
     dst = tmp_path / "copy"
     shutil.copytree(src, dst)
