@@ -4,7 +4,9 @@
     python recipes/diagnose.py checkpoint=runs/bc_multitask/checkpoints/final.pt tasks=train episodes=3 out=diag
 
 For each of the first ``episodes`` training demos of every task (the scenes the policy was trained on; the dataset
-is the checkpoint's own, from its run config, or ``data_dir``), the policy runs closed loop on the demo's scene. At
+is the checkpoint's own, from its run config, or ``data_dir``: demos collected on other seeds make it a diagnosis on
+held-out scenes, e.g. ``python recipes/collect_demos.py tasks=[turn_tap] demos_per_task=10 seed=1000 nerf_views=0
+out=DIR`` and ``data_dir=DIR``), the policy runs closed loop on the demo's scene. At
 every keyframe step ``k`` it is also run on the demo's *recorded* observation ``k``, and the two are compared:
 
 - the observations: mean absolute RGB difference (of 255), mean depth difference (cm), gripper distance (cm);
@@ -14,6 +16,9 @@ every keyframe step ``k`` it is also run on the demo's *recorded* observation ``
 - the demo's label nearest the recorded prediction (``nearest_label_k``, ``nearest_label_cm``): a prediction more
   than 4 cm off that lands nearer another keyframe's target is a step the policy confused with another (per task:
   ``step_confused_fraction`` and the ``"k->j"`` pairs), which precision alone would not explain;
+- the nearest target the expert has on the same scene under another variation (``other_variation_cm``): a miss more
+  than 4 cm off that lands nearer it than any of the demo's own labels went where another instruction would send the
+  expert (per task: ``variation_confused_fraction``), so the instruction was not read;
 - the recorded observation under the task's other instructions in the training demos (``instruction_swaps`` of
   them): how far the predicted translation moves (``instruction_swap_cm``; 0 cm: the scene alone decides, the
   instruction is ignored);
@@ -103,6 +108,7 @@ def diagnose_episode(policy, env, ds, ep, cfg: DictConfig, other_instructions: t
     tol = PlanTolerance()
     # variation-paired demos share a scene seed: the demo's variation is the seed's own plus an offset
     offset = (int(ep.variation) - env.scene_variation(ep.seed)) % env.task.num_variations
+    others_N3 = other_variation_labels(env, ep.seed, offset)
     refs = reference_states(env, ep.seed, offset)
     td = env.reset(TensorDict({K.EPISODE_SEED: torch.tensor([ep.seed]), K.VARIATION_OFFSET: torch.tensor([offset])},
                               batch_size=[]))
@@ -143,6 +149,8 @@ def diagnose_episode(policy, env, ds, ep, cfg: DictConfig, other_instructions: t
                 # the demo's label nearest the recorded prediction (its own: k): a miss landing on another step's
                 # target is a step confused, not an imprecise fit
                 **_nearest_label(rec_act[K.POSITION], labels_N3),
+                # the nearest target the expert has on this scene under another variation (another instruction)
+                **_nearest_other(rec_act[K.POSITION], others_N3),
                 "trans_err_closed_cm": float(100 * (act[K.POSITION] - label[K.POSITION]).norm()),
                 # per world axis (z: heights, e.g. a shelf's): which direction the miss has
                 "trans_err_recorded_xyz_cm": _cm_xyz(rec_act[K.POSITION] - label[K.POSITION]),
@@ -222,6 +230,23 @@ def condition_separation(policy, instructions: list[str]) -> dict | None:
     return out
 
 
+def other_variation_labels(env, seed: int, offset: int) -> torch.Tensor | None:
+    """The expert's keyframe positions ``[M, 3]`` on the scene of ``seed`` under every variation but the demo's
+    (``offset``); None for a task with one variation. (``env`` is reset: reset it again before using the scene.)"""
+    positions = []
+    for other in range(env.task.num_variations):
+        if other != offset:
+            env.reset_scene(seed, variation_offset=other)
+            positions += [np.asarray(kf.position, dtype=np.float32) for kf in env.expert_plan]
+    return torch.from_numpy(np.stack(positions)) if positions else None
+
+
+def _nearest_other(position_3: torch.Tensor, others_N3: torch.Tensor | None) -> dict:
+    if others_N3 is None:
+        return {}
+    return {"other_variation_cm": round(float(100.0 * (others_N3 - position_3.float()).norm(dim=-1).min()), 2)}
+
+
 def _nearest_label(position_3: torch.Tensor, labels_N3: torch.Tensor) -> dict:
     dist_N = 100.0 * (labels_N3.float() - position_3.float()).norm(dim=-1)
     j = int(dist_N.argmin())
@@ -238,8 +263,14 @@ def _confusion_summary(steps: list[dict]) -> dict:
     if not rec:
         return {}
     confused = [s for s in rec if s["trans_err_recorded_cm"] > CONFUSION_CM and s["nearest_label_k"] != s["k"]]
+    # a miss landing nearer a target of another variation of the scene than any of the demo's own: the policy went
+    # where another instruction sends the expert (turn_tap's other handle, 26 cm away, measured)
+    other = [s for s in rec if s["trans_err_recorded_cm"] > CONFUSION_CM
+             and s.get("other_variation_cm", float("inf")) < s["nearest_label_cm"]]
     return {"step_confused_fraction": round(len(confused) / len(rec), 3),
-            "step_confused": sorted(f"{s['k']}->{s['nearest_label_k']}" for s in confused)}
+            "step_confused": sorted(f"{s['k']}->{s['nearest_label_k']}" for s in confused),
+            **({"variation_confused_fraction": round(len(other) / len(rec), 3)}
+               if any("other_variation_cm" in s for s in rec) else {})}
 
 
 def _swap_summary(steps: list[dict]) -> dict:
@@ -310,7 +341,9 @@ def main(cfg: DictConfig) -> None:
                                               f"in {100 * s['instruction_ignored_fraction']:.0f}% of keyframes"
                                               if "instruction_swap_cm" in s else "")
               + (f"; {100 * s['step_confused_fraction']:.0f}% of keyframes predicted at another step's target"
-                 if "step_confused_fraction" in s else ""))
+                 if "step_confused_fraction" in s else "")
+              + (f", {100 * s['variation_confused_fraction']:.0f}% at another variation's"
+                 if "variation_confused_fraction" in s else ""))
 
 
 if __name__ == "__main__":

@@ -67,7 +67,9 @@ def test_smoke_full_pipeline_with_reports_and_rerun(tmp_path, data_dir):
     # the observations are compared, not the predictions
     assert first["depth_diff_cm"] < 0.1
     assert set(report["tasks"]["slide_block_to_color_target"]) >= {"success", "off_plan", "trans_err_recorded_cm",
-                                                     "trans_err_closed_cm"}
+                                                     "trans_err_closed_cm", "variation_confused_fraction"}
+    assert 0 <= report["tasks"]["slide_block_to_color_target"]["variation_confused_fraction"] <= 1
+    assert first["other_variation_cm"] > 0  # another colour's target is elsewhere on the table
     assert (tmp_path / "diag" / "diagnose.png").stat().st_size > 1000
     assert len(first["trans_err_closed_xyz_cm"]) == 3
     # the demo label nearest each recorded prediction, and the per-task share of steps predicted at another's target
@@ -223,3 +225,23 @@ def test_diagnose_uses_only_the_demos_the_run_trained_on():
     eps += [E(task="t", index=0, source="dagger", instruction="v9")]
     kept = mod.training_demos(eps, 2)
     assert [e.index for e in kept] == [0, 1] and {e.instruction for e in kept} == {"v0", "v1"}
+
+
+def test_diagnose_counts_a_miss_at_another_variations_target():
+    """A recorded prediction > 4 cm off that lands nearer a target the expert has under another variation of the
+    scene than any of the demo's own labels counts as a variation confused (the instruction not read); a miss nearer
+    its own labels, or a precise one, does not."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("diagnose_recipe", ROOT / "recipes" / "diagnose.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    def step(k, err, nearest, other):
+        return {"k": k, "trans_err_recorded_cm": err, "nearest_label_k": k, "nearest_label_cm": nearest,
+                "other_variation_cm": other}
+
+    steps = [step(0, 26.0, 26.0, 0.8), step(1, 9.0, 9.0, 20.0), step(0, 1.0, 1.0, 0.5), step(1, 1.2, 1.2, 26.0)]
+    out = mod._confusion_summary(steps)
+    assert out["variation_confused_fraction"] == 0.25 and out["step_confused_fraction"] == 0.0
+    assert "variation_confused_fraction" not in mod._confusion_summary(
+        [{k: v for k, v in s.items() if k != "other_variation_cm"} for s in steps])  # one variation: not measured
