@@ -131,8 +131,6 @@ class NSactorConfig:
         unet_channels: the UNets' per-level widths (GNFactor 8/16/32/64).
         voxel_features: ``"peract"`` (xyz in metres, rgb [0, 1], occupancy, index) or ``"local"`` (position inside
             the voxel, rgb [-1, 1], occupancy, index): see :mod:`nsactor.modules.voxelizer`.
-        voxel_colour_extremes: every level's voxels also carry the minimum and maximum colour of their points (6
-            more channels; :mod:`nsactor.modules.voxelizer`); off by default (an option, probed on turn_tap).
         cond_dim: size of the FiLM condition ``MLP(lang, proprio)`` fed to every encoder level (0: unconditioned
             encoders; the heads still see language and proprio).
         fine: the fine translation level (:class:`FineLevelConfig`; ``grid_size=0`` for a single level).
@@ -178,7 +176,6 @@ class NSactorConfig:
     feature_channels: int = 128
     unet_channels: tuple[int, int, int, int] = (8, 16, 32, 64)
     voxel_features: str = "peract"
-    voxel_colour_extremes: bool = False
     cond_dim: int = 128
     fine: FineLevelConfig = field(default_factory=FineLevelConfig)
     map_size: int = 256
@@ -241,8 +238,7 @@ class NSactorConfig:
         # the heads' sizes are the model's, whatever a config file says
         self.heads = replace(self.heads, in_channels=self.feature_channels, grid_sizes=levels, lang_dim=self.lang_dim,
                              proprio_dim=proprio.out_dim)
-        VoxelizerConfig(grid_size=self.grid_size, bounds=self.bounds, features=self.voxel_features,
-                        colour_extremes=bool(self.voxel_colour_extremes))  # validates
+        VoxelizerConfig(grid_size=self.grid_size, bounds=self.bounds, features=self.voxel_features)  # validates
 
     @property
     def levels(self) -> tuple[int, ...]:
@@ -311,8 +307,7 @@ class NSactorConfig:
 
     # --- derived module configs ----------------------------------------------------------
     def voxelizer_config(self, level: int = 0) -> VoxelizerConfig:
-        return VoxelizerConfig(grid_size=self.levels[level], bounds=self.bounds, features=self.voxel_features,
-                               colour_extremes=bool(self.voxel_colour_extremes))
+        return VoxelizerConfig(grid_size=self.levels[level], bounds=self.bounds, features=self.voxel_features)
 
     def lang_whitening_config(self) -> VocabularyWhiteningConfig:
         return VocabularyWhiteningConfig(dim=self.lang_dim, shrink=float(self.lang_whiten_shrink))
@@ -321,14 +316,12 @@ class NSactorConfig:
         # the env's low-dim state (PerAct: 4, time last); shapes of the raw input are checked by the encoding
         return ProprioEncodingConfig(dim=K.PROPRIO_DIM, time_index=K.PROPRIO_DIM - 1, time_octaves=self.time_octaves)
 
-    def unet_config(self, in_channels: int | None = None) -> UNet3DConfig:
-        """The encoders' config; ``in_channels`` defaults to the voxelizer's channels (the coarse level's input)."""
-        in_channels = self.voxelizer_config(0).channels if in_channels is None else in_channels
+    def unet_config(self, in_channels: int = 10) -> UNet3DConfig:
         return UNet3DConfig(in_channels=in_channels, channels=self.unet_channels, out_channels=self.feature_channels,
                             cond_dim=self.cond_dim)
 
     def fine_in_channels(self) -> int:
-        return self.voxelizer_config(0).channels + (self.feature_channels + 1 if self.fine.coarse_features else 0)
+        return 10 + (self.feature_channels + 1 if self.fine.coarse_features else 0)
 
     def condenser_config(self) -> CondenserConfig:
         groups = 8 if self.condenser_hidden % 8 == 0 else 1

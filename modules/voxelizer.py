@@ -17,11 +17,6 @@ Two channel layouts (``VoxelizerConfig.features``), both 10 channels:
 
 Empty voxels hold zeros in channels 0:7.
 
-``colour_extremes=True`` appends six channels: 10:13 the per-channel minimum and 13:16 the maximum of the colours in
-the voxel (the mean's mapping, zeros when empty). A small saturated part inside a larger grey one (turn_tap's 1.6 cm
-red or blue cap on a chrome lever, in a 4 cm voxel) moves the mean by 0.1-0.2 but the minimum of the other channels
-by 0.5-0.7 (measured on held-out tap scenes), so the part stays visible at a coarse resolution.
-
 ``"local"`` (the ``cpu`` preset's coarse-to-fine levels): channels 0:3 hold the mean position of the points *inside
 their voxel* (``2 * (mean - centre) / voxel_size`` in [-1, 1]), 3:6 the mean colour mapped to [-1, 1] (PerAct's
 ``_norm_rgb``), 6 the occupancy and 7:10 the voxel index mapped to [-1, 1]. Nothing in it depends on where the box is
@@ -77,17 +72,11 @@ class VoxelizerConfig:
         bounds: scene box ``(x_min, y_min, z_min, x_max, y_max, z_max)`` in metres, world frame (the default box
             when ``forward`` is not given per-item boxes).
         features: channel layout, ``"peract"`` or ``"local"`` (module docstring).
-        colour_extremes: append the per-voxel minimum and maximum colour (6 channels; module docstring).
     """
 
     grid_size: int = 100
     bounds: tuple[float, float, float, float, float, float] = SCENE_BOUNDS
     features: str = "peract"
-    colour_extremes: bool = False
-
-    @property
-    def channels(self) -> int:
-        return NUM_VOXEL_CHANNELS + (6 if self.colour_extremes else 0)
 
     def __post_init__(self):
         if self.features not in VOXEL_FEATURES:
@@ -154,7 +143,7 @@ class Voxelizer(nn.Module):
             boxes_B6: optional per-item boxes ``(min xyz, max xyz)``; default: ``cfg.bounds`` for every item.
 
         Returns:
-            float32 ``[B, 10, D, D, D]`` voxel grid (16 channels with ``colour_extremes``; module docstring).
+            float32 ``[B, 10, D, D, D]`` voxel grid (layout in the module docstring).
         """
         if points_BN3.ndim != 3 or points_BN3.shape[-1] != 3:
             raise ValueError(f"points must be [B, N, 3], got shape {tuple(points_BN3.shape)}")
@@ -219,18 +208,10 @@ class Voxelizer(nn.Module):
 
         sums_BV7 = rows.view(B, n_vox, 7)
         count_BV1 = sums_BV7[..., 6:7]
-        out = torch.empty(B, n_vox, self.cfg.channels, dtype=torch.float32, device=dev)
-        if self.cfg.colour_extremes:
-            # one scatter for both: the max is minus the min of the negated colours; include_self=False: a voxel's
-            # value is its points' extreme, voxels without points keep the zero
-            ext = torch.zeros(B * n_vox, 6, dtype=torch.float32, device=dev)
-            ext.scatter_reduce_(0, target_M[:, None].expand(-1, 6), torch.cat([col_M3, -col_M3], dim=-1), "amin",
-                                include_self=False)
-            out[..., 10:13] = ext[:, :3].view(B, n_vox, 3)
-            out[..., 13:16] = -ext[:, 3:].view(B, n_vox, 3)
+        out = torch.empty(B, n_vox, NUM_VOXEL_CHANNELS, dtype=torch.float32, device=dev)
         out[..., :6] = sums_BV7[..., :6] / count_BV1.clamp(min=1.0)
         out[..., 6:7] = count_BV1.clamp(max=1.0)  # counts are integers >= 0, so this is the occupancy
         index = self.index_grid_3DDD * 2.0 - 1.0 if self.cfg.features == "local" else self.index_grid_3DDD
         out[..., 7:10] = index.reshape(3, n_vox).T
         # [B, D, D, D, 10] in memory, [B, 10, D, D, D] logically: channels_last_3d, what the encoders run in
-        return out.view(B, d, d, d, self.cfg.channels).permute(0, 4, 1, 2, 3)
+        return out.view(B, d, d, d, NUM_VOXEL_CHANNELS).permute(0, 4, 1, 2, 3)

@@ -392,22 +392,3 @@ def test_time_octaves_feed_the_condition_and_heads_and_round_trip(demos, encoder
     assert gap(actor.net) > 3 * gap(raw.net)
     with pytest.raises(ValueError, match="time_octaves must be an int in"):
         NSactorConfig.cpu(time_octaves=-2)
-
-
-def test_colour_extremes_reach_both_encoders_and_round_trip(demos, encoder):
-    """``voxel_colour_extremes``: both levels' voxels carry 16 channels, both encoders take them (the fine one after
-    them its 17 coarse channels), the first conv's extra input weights get gradients, and the config round-trips
-    (older configs without the field build the 10-channel model)."""
-    batch, ds = _batch(demos, encoder, n=2)
-    cfg, actor, loss = _agent(encoder, ds, voxel_colour_extremes=True)
-    net = actor.net
-    assert net.voxelizer.cfg.channels == net.fine_voxelizer.cfg.channels == 16
-    assert net.encoder.cfg.in_channels == 16 and net.fine_encoder.cfg.in_channels == 16 + cfg.feature_channels + 1
-    with torch.no_grad():
-        assert actor(batch.clone())[A.VOXELS].shape[1] == 16
-    out = loss(batch)
-    (out[A.LOSS_TRANS] + out[A.LOSS_ROT]).backward()
-    assert net.encoder.conv0.conv.weight.grad[:, 10:].abs().sum() > 0
-    assert NSactorConfig.from_dict(cfg.to_dict()) == cfg
-    old = {k: v for k, v in NSactorConfig.cpu().to_dict().items() if k != "voxel_colour_extremes"}
-    assert NSactorConfig.from_dict(old).unet_config().in_channels == 10

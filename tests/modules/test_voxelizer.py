@@ -63,29 +63,6 @@ def test_hand_built_points():
     torch.testing.assert_close(out[INDEX_CHANNELS, 9, 0, 4], torch.tensor([9, 0, 4]) / (D - 1))
 
 
-@pytest.mark.parametrize("features", ["peract", "local"])
-def test_colour_extremes_keep_a_small_saturated_part_visible(features):
-    """``colour_extremes``: channels 10:13 / 13:16 hold the per-channel min / max of the voxel's colours (the mean's
-    mapping), zeros where empty; the first 10 channels are the plain voxelizer's, bit for bit."""
-    c = _centre(1, 2, 3)
-    grey, red = [0.72, 0.74, 0.78], [0.85, 0.12, 0.10]
-    points = torch.tensor(np.array([c, c + 0.01, c - 0.01, c + 0.02, _centre(6, 6, 6)]), dtype=torch.float32)[None]
-    colors = torch.tensor([grey, grey, grey, red, [0.2, 0.4, 0.6]], dtype=torch.float32)[None]
-    plain = Voxelizer(VoxelizerConfig(grid_size=D, bounds=BOX, features=features))(points, colors)[0]
-    vox = Voxelizer(VoxelizerConfig(grid_size=D, bounds=BOX, features=features, colour_extremes=True))
-    out = vox(points, colors)[0]
-    assert vox.cfg.channels == 16 and out.shape == (16, D, D, D)
-    assert torch.equal(out[:10], plain)
-    to = (lambda x: torch.tensor(x) * 2 - 1) if features == "local" else torch.tensor
-    torch.testing.assert_close(out[10:13, 1, 2, 3], to([0.72, 0.12, 0.10]))  # red's G and B
-    torch.testing.assert_close(out[13:16, 1, 2, 3], to([0.85, 0.74, 0.78]))
-    torch.testing.assert_close(out[10:13, 6, 6, 6], to([0.2, 0.4, 0.6]))  # one point: min = max = its colour
-    torch.testing.assert_close(out[13:16, 6, 6, 6], to([0.2, 0.4, 0.6]))
-    assert out[10:, 5, 5, 5].abs().sum() == 0  # empty
-    # the mean moved by less than a third of what the minimum did
-    assert (plain[4, 1, 2, 3] - to([0.74])[0]).abs() < (out[11, 1, 2, 3] - to([0.74])[0]).abs() / 3
-
-
 def test_batch_items_are_independent():
     vox = Voxelizer(VoxelizerConfig(grid_size=D, bounds=BOX))
     p = torch.tensor(np.array([_centre(0, 0, 0), _centre(3, 4, 5)]), dtype=torch.float32)
