@@ -16,7 +16,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from filelock import FileLock
 from tensordict import TensorDict
 from torchrl.envs.utils import step_mdp
 
@@ -32,7 +31,7 @@ from ..sim.arena import STATIC_CAMERAS
 from .io import atomic_write_json
 from .plan import PlanTolerance, advance, on_plan, perturbable, reference_states, world_state
 from .rollout import EngineConfig, WorkerSpec, run_rollouts
-from .storage import METADATA, DatasetSpec, DemoWriter, read_metadata
+from .storage import METADATA, DatasetSpec, DemoWriter, read_metadata, writer_lock
 
 
 @dataclass
@@ -475,13 +474,7 @@ def _collect(cfg: CollectionConfig, policy_factory, episode_fn) -> dict:
     if cfg.demos_per_task < 0 or cfg.workers < 1:
         raise ValueError(f"demos_per_task must be >= 0 and workers >= 1, got {cfg.demos_per_task}, {cfg.workers}")
     engine = EngineConfig(engine=cfg.engine, workers=cfg.workers, ray_address=cfg.ray_address, progress=cfg.progress)
-    # One writer per dataset folder at a time: two recipes started together on the same folder (two probes of one
-    # task, say) both found it empty, both wrote into it, and the second one's reader saw a truncated file
-    # (measured). The second now waits here, then finds the first one's demos committed and collects only what is
-    # still missing. The lock file sits beside the folder, which may not exist yet.
-    lock = Path(f"{Path(cfg.out).resolve()}.lock")
-    lock.parent.mkdir(parents=True, exist_ok=True)
-    with FileLock(lock):
+    with writer_lock(cfg.out):  # one writer per dataset folder; a second one waits, then adds what is missing
         run = CollectionRun(cfg)
         if run.total == 0:
             return run.close()

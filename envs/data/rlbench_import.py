@@ -45,7 +45,7 @@ from ..sim.robot import FINGER_MAX
 from .io import atomic_write_json
 from .keyframes import discover_keyframes
 from .rlbench import EpisodeRef, RLBenchEpisode, find_episodes, ordered_results, read_episode, rlbench_to_opencv
-from .storage import METADATA, DatasetError, DatasetSpec, DemoWriter, read_metadata
+from .storage import METADATA, DatasetError, DatasetSpec, DemoWriter, read_metadata, writer_lock
 
 IMPORT_JSON = "import.json"
 SOURCE = "rlbench"  # Episode.source of imported episodes
@@ -227,7 +227,13 @@ def task_ids_for(tasks: list[str], known: dict[str, int]) -> dict[str, int]:
 
 
 def import_rlbench(cfg: ImportConfig) -> dict:
-    """Convert the episodes under ``cfg.src`` into a dataset at ``cfg.out``; returns the ``import.json`` record."""
+    """Convert the episodes under ``cfg.src`` into a dataset at ``cfg.out``; returns the ``import.json`` record.
+    Holds the folder's :func:`writer_lock`, as a collection does."""
+    with writer_lock(cfg.out):
+        return _import_rlbench(cfg)
+
+
+def _import_rlbench(cfg: ImportConfig) -> dict:
     t0 = time.perf_counter()
     refs = find_episodes(cfg.src, cfg.tasks)
     if not refs:

@@ -43,6 +43,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from filelock import FileLock
 from tensordict import TensorDict, TensorDictBase
 
 from .. import keys as K
@@ -271,6 +272,16 @@ def open_storage(root: Path, meta: Metadata, verify: bool) -> TensorDict:
                 raise DatasetError(f"{folder / (name + '.memmap')}: checksum mismatch in the committed rows "
                                    f"(the file was modified or corrupted)")
     return data
+
+
+def writer_lock(root: str | os.PathLike) -> FileLock:
+    """The lock every writer of the dataset at ``root`` holds while it writes (``<root>.lock``, beside the folder,
+    which may not exist yet): two recipes started together on one folder both found it empty, both wrote into it,
+    and the second one's reader saw a truncated file (measured). The second now waits, then finds the first one's
+    episodes committed and adds only what is still missing."""
+    lock = Path(f"{Path(root).resolve()}.lock")
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    return FileLock(lock)
 
 
 class DemoWriter:

@@ -212,15 +212,22 @@ def test_a_wall_clock_budget_stops_early_and_the_report_states_the_steps_run(tmp
     assert f"{run['steps']} training steps" in text and "100000 training steps" not in text
 
 
-def test_diagnose_uses_only_the_demos_the_run_trained_on():
-    """A folder may hold more demos than the run trained on (a 20-demo run's folder reused by a 10-demo run): the
-    diagnosis, and the instructions it swaps in, come from the first ``demos_per_task`` expert demos only."""
+def _diagnose_recipe():
+    """``recipes/diagnose.py`` as a module (recipes are scripts, not part of the package)."""
     import importlib.util
-    from types import SimpleNamespace as E
 
     spec = importlib.util.spec_from_file_location("diagnose_recipe", ROOT / "recipes" / "diagnose.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
+    return mod
+
+
+def test_diagnose_uses_only_the_demos_the_run_trained_on():
+    """A folder may hold more demos than the run trained on (a 20-demo run's folder reused by a 10-demo run): the
+    diagnosis, and the instructions it swaps in, come from the first ``demos_per_task`` expert demos only."""
+    from types import SimpleNamespace as E
+
+    mod = _diagnose_recipe()
     eps = [E(task="t", index=i, source="expert", instruction=f"v{i % 3}") for i in range(4)]
     eps += [E(task="t", index=0, source="dagger", instruction="v9")]
     kept = mod.training_demos(eps, 2)
@@ -231,11 +238,8 @@ def test_diagnose_counts_a_miss_at_another_variations_target():
     """A recorded prediction > 4 cm off that lands nearer a target the expert has under another variation of the
     scene than any of the demo's own labels counts as a variation confused (the instruction not read); a miss nearer
     its own labels, or a precise one, does not."""
-    import importlib.util
+    mod = _diagnose_recipe()
 
-    spec = importlib.util.spec_from_file_location("diagnose_recipe", ROOT / "recipes" / "diagnose.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
     def step(k, err, nearest, other):
         return {"k": k, "trans_err_recorded_cm": err, "nearest_label_k": k, "nearest_label_cm": nearest,
                 "other_variation_cm": other}
