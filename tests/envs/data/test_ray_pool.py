@@ -112,12 +112,21 @@ def test_ray_collection_gives_the_local_rows(cluster, local_demos, tmp_path):
     _assert_same_demos(_demos(local_demos), _demos(tmp_path / "ray"))
 
 
-def _ray_workers(name: str) -> list[psutil.Process]:
+def _ray_workers(name: str, address: str) -> list[psutil.Process]:
+    """This cluster's Ray workers running ``name``. A worker is a child of its node's raylet, whose
+    ``--gcs-address`` ends with the cluster's port (its host part is the machine's address, not always the one we
+    passed): another cluster on the machine (e.g. a second test run) is left alone."""
+    gcs_port = ":" + address.rsplit(":", 1)[1]
     procs = []
     for p in psutil.process_iter(["cmdline"]):
         cmd = p.info["cmdline"] or []
         if cmd and cmd[0].startswith(f"ray::{name}"):
-            procs.append(p)
+            try:
+                if any(arg.startswith("--gcs-address=") and arg.endswith(gcs_port)
+                       for parent in p.parents() for arg in parent.cmdline()):
+                    procs.append(p)
+            except psutil.Error:  # the process or a parent ended meanwhile
+                pass
     return procs
 
 
@@ -132,7 +141,7 @@ def test_killed_ray_worker_loses_nothing_and_its_demo_is_redone(cluster, local_d
     try:
         while time.time() < deadline and killed is None:  # kill a busy worker once a first demo is committed
             if (out / "metadata.json").exists() and read_metadata(out).committed_rows > 0:
-                busy = _ray_workers("RolloutActor.run")
+                busy = _ray_workers("RolloutActor.run", cluster)
                 if busy:
                     killed = busy[0].pid
                     os.kill(killed, signal.SIGKILL)
