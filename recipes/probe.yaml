@@ -50,6 +50,7 @@ train:
   weight_decay: 1.0e-6
   task_uniform: true
   se3_augmentation: true
+  se3_yaw_deg: 45.0           # bc_multitask.yaml documents it
   se3_canonical_yaw: false    # bc_multitask.yaml documents it
   use_augmentation_frames: false  # PerAct demo-augmentation rows off: closed loop never sees them (experiments M1)
   log_every: 100

@@ -87,6 +87,12 @@ class SE3AugmentationConfig:
     # half circle). True: re-canonicalize the turned label, for the tasks whose every stored label is canonical.
     canonical_yaw: bool = False
 
+    def __post_init__(self):
+        if not 0.0 <= self.yaw_deg <= 180.0:
+            raise ValueError(f"SE(3) augmentation yaw_deg must be in [0, 180] degrees, got {self.yaw_deg}")
+        if self.yaw_step_deg <= 0.0:
+            raise ValueError(f"SE(3) augmentation yaw_step_deg must be > 0 degrees, got {self.yaw_step_deg}")
+
 
 class SE3Augmentation:
     """Sample-time transform: perturbs every 3D quantity of a batch and recomputes the action labels.

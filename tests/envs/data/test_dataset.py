@@ -332,6 +332,27 @@ def test_se3_canonical_yaw_flips_turned_labels_back_to_the_experts_convention(da
     assert canonical_yaw_tasks(rows).tolist() == [0]
 
 
+def test_se3_yaw_range_is_the_configured_one_and_bad_ranges_are_refused():
+    """yaw_deg bounds the augmentation's yaw (180: the whole circle, as probed for the full-circle tasks); a range
+    outside [0, 180] degrees or a non-positive step is refused with the value named."""
+    from nsactor.envs.data import SE3AugmentationConfig
+    from nsactor.envs.data.sampling import SE3Augmentation
+
+    positions = np.tile([[0.2, 0.0, 0.9]], (400, 1))  # the bounds' middle: every perturbation is admissible
+    for yaw_deg in (45.0, 180.0):
+        aug = SE3Augmentation(SE3AugmentationConfig(yaw_deg=yaw_deg), generator=torch.Generator().manual_seed(0))
+        T = aug.perturbations(positions)
+        yaws = np.degrees(np.arctan2(T[:, 1, 0], T[:, 0, 0]))
+        assert np.abs(yaws).max() <= yaw_deg + 1e-6
+        assert np.abs(yaws).max() >= yaw_deg - 5.0  # the range is used, not only its middle
+        np.testing.assert_allclose(np.round(yaws / 5.0) * 5.0, yaws, atol=1e-6)  # 5-degree steps (PerAct)
+    for bad in (-5.0, 190.0):
+        with pytest.raises(ValueError, match=rf"yaw_deg must be in \[0, 180\] degrees, got {bad}"):
+            SE3AugmentationConfig(yaw_deg=bad)
+    with pytest.raises(ValueError, match="yaw_step_deg must be > 0"):
+        SE3AugmentationConfig(yaw_step_deg=0.0)
+
+
 def test_writer_rejects_a_different_spec(dataset):
     with pytest.raises(DatasetError, match="use another folder"):
         DemoWriter(dataset, DatasetSpec(cameras=("front",), image_size=64, nerf_views=2, nerf_image_size=16), 10)
