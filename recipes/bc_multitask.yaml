@@ -66,8 +66,8 @@ train:                        # -> the training loop
   weight_decay: 1.0e-6        # PerAct / GNFactor
   task_uniform: true
   se3_augmentation: true
-  se3_yaw_deg: 45.0          # augmentation yaw up to +-this (PerAct: 45); 180 probed on the full-circle tasks tap
-                              # and slide: no gain on held-out scenes (experiments section 14)
+  se3_yaw_deg: 45.0           # augmentation yaw up to +-this (PerAct: 45); 180 probed on the full-circle tasks tap
+                              # and slide: no held-out gain (experiments section 14)
   se3_canonical_yaw: false    # true: an augmented label turned past +-90 deg of yaw flips to the
                               # expert's canonical parallel-jaw grasp, for tasks whose labels all are (sampling.py)
   use_augmentation_frames: false  # PerAct demo-augmentation rows off: closed loop never sees them (experiments M1)

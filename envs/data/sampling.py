@@ -89,7 +89,8 @@ class SE3AugmentationConfig:
 
     def __post_init__(self):
         if not 0.0 <= self.yaw_deg <= 180.0:
-            raise ValueError(f"SE(3) augmentation yaw_deg must be in [0, 180] degrees, got {self.yaw_deg}")
+            raise ValueError("SE(3) augmentation yaw_deg (train.se3_yaw_deg) must be in [0, 180] degrees, "
+                             f"got {self.yaw_deg}")
         if self.yaw_step_deg <= 0.0:
             raise ValueError(f"SE(3) augmentation yaw_step_deg must be > 0 degrees, got {self.yaw_step_deg}")
 

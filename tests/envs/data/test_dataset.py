@@ -347,7 +347,7 @@ def test_se3_yaw_range_is_the_configured_one_and_bad_ranges_are_refused():
         assert np.abs(yaws).max() >= yaw_deg - 5.0  # the range is used, not only its middle
         np.testing.assert_allclose(np.round(yaws / 5.0) * 5.0, yaws, atol=1e-6)  # 5-degree steps (PerAct)
     for bad in (-5.0, 190.0):
-        with pytest.raises(ValueError, match=rf"yaw_deg must be in \[0, 180\] degrees, got {bad}"):
+        with pytest.raises(ValueError, match=rf"\(train.se3_yaw_deg\) must be in \[0, 180\] degrees, got {bad}"):
             SE3AugmentationConfig(yaw_deg=bad)
     with pytest.raises(ValueError, match="yaw_step_deg must be > 0"):
         SE3AugmentationConfig(yaw_step_deg=0.0)
