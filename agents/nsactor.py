@@ -62,7 +62,7 @@ from nsactor.modules.q_heads import (
     index_to_flat,
 )
 from nsactor.modules.unet3d import UNet3D, UNet3DConfig
-from nsactor.modules.voxelizer import Voxelizer, VoxelizerConfig
+from nsactor.modules.voxelizer import NUM_VOXEL_CHANNELS, Voxelizer, VoxelizerConfig
 from nsactor.modules.vqvae import MultiScaleVQVAE, VQVAEConfig
 from tensordict import NonTensorData, NonTensorStack, TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
@@ -316,12 +316,12 @@ class NSactorConfig:
         # the env's low-dim state (PerAct: 4, time last); shapes of the raw input are checked by the encoding
         return ProprioEncodingConfig(dim=K.PROPRIO_DIM, time_index=K.PROPRIO_DIM - 1, time_octaves=self.time_octaves)
 
-    def unet_config(self, in_channels: int = 10) -> UNet3DConfig:
+    def unet_config(self, in_channels: int = NUM_VOXEL_CHANNELS) -> UNet3DConfig:
         return UNet3DConfig(in_channels=in_channels, channels=self.unet_channels, out_channels=self.feature_channels,
                             cond_dim=self.cond_dim)
 
     def fine_in_channels(self) -> int:
-        return 10 + (self.feature_channels + 1 if self.fine.coarse_features else 0)
+        return NUM_VOXEL_CHANNELS + (self.feature_channels + 1 if self.fine.coarse_features else 0)
 
     def condenser_config(self) -> CondenserConfig:
         groups = 8 if self.condenser_hidden % 8 == 0 else 1

@@ -415,7 +415,7 @@ def dataset_for_training(root: Path, train_cfg: DictConfig, seed: int, demos_per
     probe's held-out demos), task-uniform batches, SE(3) augmentation as configured."""
     aug = None
     if train_cfg.se3_augmentation:
-        aug = SE3AugmentationConfig(yaw_deg=float(train_cfg.get("se3_yaw_deg", 45.0)),
+        aug = SE3AugmentationConfig(yaw_deg=float(train_cfg.get("se3_yaw_deg", SE3AugmentationConfig.yaw_deg)),
                                     canonical_yaw=bool(train_cfg.get("se3_canonical_yaw", False)))
     return load_demos(root, batch_size=int(train_cfg.batch_size), task_uniform=bool(train_cfg.task_uniform),
                       se3_augmentation=aug, seed=seed,
