@@ -18,7 +18,8 @@ every keyframe step ``k`` it is also run on the demo's *recorded* observation ``
   ``step_confused_fraction`` and the ``"k->j"`` pairs), which precision alone would not explain;
 - the nearest target the expert has on the same scene under another variation (``other_variation_cm``): a miss more
   than 4 cm off that lands nearer it than any of the demo's own labels went where another instruction would send the
-  expert (per task: ``variation_confused_fraction``), so the instruction was not read;
+  expert (per task: ``variation_confused_fraction``), so the instruction was not read; a step confusion at a
+  target that another variation shares is counted apart (``step_or_variation_fraction``: either reading holds);
 - the recorded observation under the task's other instructions in the training demos (``instruction_swaps`` of
   them): how far the predicted translation moves (``instruction_swap_cm``; 0 cm: the scene alone decides, the
   instruction is ignored);
@@ -231,13 +232,24 @@ def condition_separation(policy, instructions: list[str]) -> dict | None:
 
 
 def other_variation_labels(env, seed: int, offset: int) -> torch.Tensor | None:
-    """The expert's keyframe positions ``[M, 3]`` on the scene of ``seed`` under every variation but the demo's
-    (``offset``); None for a task with one variation. (``env`` is reset: reset it again before using the scene.)"""
-    positions = []
-    for other in range(env.task.num_variations):
-        if other != offset:
-            env.reset_scene(seed, variation_offset=other)
-            positions += [np.asarray(kf.position, dtype=np.float32) for kf in env.expert_plan]
+    """The expert's keyframe positions ``[M, 3]`` on the demo's own scene (``seed`` under the variation ``offset``
+    after the seed's own) for every other variation of the task; None for a task with one variation.
+
+    The other variations' plans are made on the placed scene itself (the task's expert under another variation, as
+    ``variations_per_scene`` checks them), not by resetting to ``seed`` under another offset: a reset places the
+    scene anew until *that* variation's plan is feasible, so its layout can differ from the demo's (then a miss that
+    lands on another variation's target, e.g. slide's blue third push start, which is yellow's first, read as
+    8-13 cm away from it). ``env`` is left reset to the demo's scene."""
+    env.reset_scene(seed, variation_offset=offset)
+    own, positions = env.task.variation, []
+    try:
+        for other in range(env.task.num_variations):
+            if other != own:
+                env.task.variation = other
+                positions += [np.asarray(kf.position, dtype=np.float32)
+                              for kf in env.task.expert_keyframes(env.sim)]
+    finally:
+        env.task.variation = own
     return torch.from_numpy(np.stack(positions)) if positions else None
 
 
@@ -256,6 +268,8 @@ def _nearest_label(position_3: torch.Tensor, labels_N3: torch.Tensor) -> dict:
 # a recorded prediction this far (cm) from its own label, and nearer another keyframe's label of the same demo, counts
 # as a confused step (4 cm: more than one fine voxel's diagonal, 2 cm voxels; measured misses are 20-40 cm)
 CONFUSION_CM = 4.0
+# another step's label and another variation's target this close (cm) to each other are one target for the diagnosis
+SHARED_CM = 0.5
 
 
 def _confusion_summary(steps: list[dict]) -> dict:
@@ -267,9 +281,14 @@ def _confusion_summary(steps: list[dict]) -> dict:
     # where another instruction sends the expert (turn_tap's other handle, 26 cm away, measured)
     other = [s for s in rec if s["trans_err_recorded_cm"] > CONFUSION_CM
              and s.get("other_variation_cm", float("inf")) < s["nearest_label_cm"]]
+    # a step confusion at a target another variation shares (slide's blue and yellow paths share two push starts):
+    # both readings hold, so the ties are counted apart (strict "<" above leaves them to the step reading)
+    shared = [s for s in confused
+              if abs(s.get("other_variation_cm", float("inf")) - s["nearest_label_cm"]) <= SHARED_CM]
     return {"step_confused_fraction": round(len(confused) / len(rec), 3),
             "step_confused": sorted(f"{s['k']}->{s['nearest_label_k']}" for s in confused),
-            **({"variation_confused_fraction": round(len(other) / len(rec), 3)}
+            **({"variation_confused_fraction": round(len(other) / len(rec), 3),
+                "step_or_variation_fraction": round(len(shared) / len(rec), 3)}
                if any("other_variation_cm" in s for s in rec) else {})}
 
 
@@ -342,7 +361,8 @@ def main(cfg: DictConfig) -> None:
                                               if "instruction_swap_cm" in s else "")
               + (f"; {100 * s['step_confused_fraction']:.0f}% of keyframes predicted at another step's target"
                  if "step_confused_fraction" in s else "")
-              + (f", {100 * s['variation_confused_fraction']:.0f}% at another variation's"
+              + (f", {100 * s['variation_confused_fraction']:.0f}% at another variation's, "
+                 f"{100 * s['step_or_variation_fraction']:.0f}% at a target both share"
                  if "variation_confused_fraction" in s else ""))
 
 

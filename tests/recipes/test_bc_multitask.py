@@ -9,6 +9,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from nsactor.agents.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
@@ -249,3 +250,36 @@ def test_diagnose_counts_a_miss_at_another_variations_target():
     assert out["variation_confused_fraction"] == 0.25 and out["step_confused_fraction"] == 0.0
     assert "variation_confused_fraction" not in mod._confusion_summary(
         [{k: v for k, v in s.items() if k != "other_variation_cm"} for s in steps])  # one variation: not measured
+    # a miss at another step's label that another variation shares (a tie): a step confusion, counted apart as both
+    tie = {"k": 0, "trans_err_recorded_cm": 15.0, "nearest_label_k": 2, "nearest_label_cm": 3.0,
+           "other_variation_cm": 3.0}
+    out = mod._confusion_summary(steps + [tie])
+    assert out["step_confused_fraction"] == 0.2 and out["step_or_variation_fraction"] == 0.2
+    assert out["variation_confused_fraction"] == 0.2  # the tie is not read as the instruction ignored
+
+
+def test_diagnose_finds_other_variations_targets_on_the_demos_own_scene():
+    """The other variations' expert targets come from the demo's placed scene: slide's blue and yellow paths share
+    two push starts, so one of each demo's labels is another variation's target exactly. A reset under another
+    variation offset re-places the scene until that variation's plan is feasible (held-out scene 3 of seed 1000
+    moved by 23.5 cm, measured), so it must not be where those targets come from; the env stays on the demo's scene."""
+    from nsactor.envs import make_env
+    from nsactor.envs.seeding import episode_seeds
+
+    mod = _diagnose_recipe()
+    task = "slide_block_to_color_target"
+    env = make_env(task, cameras=("front",), image_size=32, nerf_views=0)
+    try:
+        seed = int(episode_seeds(1000, task, 4)[3])
+        env.reset_scene(seed)
+        assert env.task.variation_names[env.variation] in ("blue", "yellow")
+        base = env.sim.body_pose(env.task.BASE)[0].copy()
+        own_N3 = torch.tensor(np.stack([kf.position for kf in env.expert_plan]), dtype=torch.float32)
+        others_M3 = mod.other_variation_labels(env, seed, 0)
+        assert others_M3.shape == (2 + 2 + 5, 3)  # the three other colours' paths: 2, 2 and 5 pushes
+        gap_N = torch.cdist(own_N3, others_M3).min(dim=1).values
+        assert gap_N[0] < 1e-5 and gap_N[2] < 1e-5 and gap_N[1] > 0.05  # first and third push starts shared
+        assert np.allclose(env.sim.body_pose(env.task.BASE)[0], base)
+        assert env.task.variation == env.variation
+    finally:
+        env.close()
