@@ -84,6 +84,16 @@ def make_optimizer(train_cfg: DictConfig, loss):
                      name=str(train_cfg.optimizer))
 
 
+def training_scenes(cfg: DictConfig, tasks: list[str]) -> int:
+    """How many of each task's first scene seeds (``data.seed``) the training demos cover: ``demos_per_task`` over
+    the demos a scene holds under variation pairing (``data.variations_per_scene``; the largest over ``tasks``, so
+    every task's evaluated scenes were trained on). Without pairing, one scene per demo. The closed loop on them runs
+    each scene under its own variation (offset 0), a (scene, instruction) pair the training demos hold; the seeds
+    after them are scenes the run never saw."""
+    m = max(demos_per_scene(variations_per_scene(cfg.data), get_task_class(t).num_variations) for t in tasks)
+    return -(-int(cfg.demos_per_task) // m)  # a last, partly paired scene was trained on under offset 0
+
+
 def closed_loop(checkpoint: Path, cfg: DictConfig, tasks: list[str], seed: int, episodes: int) -> dict:
     ecfg = EvalConfig(tasks=tasks, episodes_per_task=episodes, workers=int(cfg.eval.workers), seed=seed,
                       max_keyframes=int(cfg.eval.max_keyframes), progress=bool(cfg.progress),
@@ -165,14 +175,17 @@ def main(cfg: DictConfig) -> None:
         "dagger": {"rounds": rounds}, "data": settings,
     }
     success = {}
-    if cfg.eval.train_scenes:  # the demos' own scenes: episode i of task t is episode_seeds(data.seed, t, n)[i]
-        success["train_scenes"] = closed_loop(checkpoint, cfg, tasks, int(cfg.data.seed), int(cfg.demos_per_task))
+    if cfg.eval.train_scenes:  # the demos' own scenes: scene i of task t is episode_seeds(data.seed, t, ..)[i]
+        success["train_scenes"] = closed_loop(checkpoint, cfg, tasks, int(cfg.data.seed),
+                                              training_scenes(cfg, tasks))
     if int(cfg.eval.heldout_episodes) > 0:
         success["heldout"] = closed_loop(checkpoint, cfg, tasks, int(cfg.eval.heldout_seed),
                                          int(cfg.eval.heldout_episodes))
     result["success"] = success
     overrides = OmegaConf.to_container(cfg.model.overrides, resolve=True) if cfg.model.get("overrides") else {}
-    result |= {"model": model_cfg.to_dict(), "overrides": overrides,
+    # the whole resolved config (demos, data pairing, seeds): a row's JSON says what ran without its command line
+    result |= {"run_config": OmegaConf.to_container(cfg, resolve=True), "model": model_cfg.to_dict(),
+               "overrides": overrides,
                "train_cfg": OmegaConf.to_container(cfg.train, resolve=True), "tokenizer": tok_info, "history": history,
                "timings": {"data_s": round(t_data, 1), "train_s": round(train_seconds, 1),
                            "dagger_s": round(clock.paused, 1),

@@ -66,7 +66,8 @@ train:
     replan_limit: 0
 
 eval:
-  train_scenes: true          # closed loop on the training demos' own scenes (seed = data.seed)
+  train_scenes: true          # closed loop on the training demos' own scenes (seed = data.seed; with data pairing the
+                              # demos_per_task / variations_per_scene scenes trained on, each under its own variation)
   heldout_episodes: 10        # per task, on held-out seeds
   heldout_seed: 1000
   workers: 2

@@ -34,6 +34,8 @@ def test_probe_writes_the_documented_json(tmp_path):
     assert 0.0 <= r["success"]["heldout"]["mean"] <= 1.0
     assert r["history"] and "acc_trans_fine" in r["history"][0]
     assert (tmp_path / "p" / "final.pt").exists()
+    run = r["run_config"]  # what ran, beyond the command line's overrides
+    assert run["demos_per_task"] == 2 and run["seed"] == 4 and run["data"]["variations_per_scene"] == 1
 
 
 def test_probe_refuses_a_non_positive_budget(tmp_path):
@@ -48,3 +50,27 @@ def test_probe_refuses_held_out_demos_that_would_share_a_paired_training_scene(t
          "progress=false"], cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert proc.returncode != 0 and "demos_per_task (3) must be a multiple of turn_tap's 2" in proc.stderr
     assert not (tmp_path / "data").exists()  # refused before anything was collected
+
+
+def test_probe_evaluates_only_scenes_the_training_demos_cover():
+    """With variation-paired demos a task's 60 demos cover 30 scenes (each under two instructions): the memorization
+    check runs those 30 seeds, not 60 (whose second half the run never saw); unpaired, one scene per demo; a task with
+    fewer variations than the pairing pairs fewer demos per scene, and every task's evaluated scenes were trained on."""
+    import importlib.util
+
+    from omegaconf import OmegaConf
+
+    spec = importlib.util.spec_from_file_location("probe_recipe", ROOT / "recipes" / "probe.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+
+    def cfg(n, m):
+        return OmegaConf.create({"demos_per_task": n, "data": {"variations_per_scene": m}})
+
+    slide, phone = "slide_block_to_color_target", "phone_on_base"  # 4 variations / 1
+    assert mod.training_scenes(cfg(60, 2), [slide]) == 30
+    assert mod.training_scenes(cfg(40, 4), [slide]) == 10
+    assert mod.training_scenes(cfg(10, 1), [slide]) == 10
+    assert mod.training_scenes(cfg(10, 2), [phone]) == 10  # one variation: no pairing
+    assert mod.training_scenes(cfg(20, 2), [slide, phone]) == 10
+    assert mod.training_scenes(cfg(5, 2), [slide]) == 3  # demo 4 is scene 2 under its own variation
