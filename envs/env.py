@@ -382,14 +382,16 @@ class PandaKeyframeEnv(EnvBase):
         m = min(self.variations_per_scene, self.task.num_variations)
         if own is None or m == 1:
             return True
+        return all(self._feasible(self.expert_plan_under(v))
+                   for v in ((own + k) % self.task.num_variations for k in range(m)) if v != self.variation)
+
+    def expert_plan_under(self, variation: int) -> list[Keyframe]:
+        """The expert's plan on the placed scene as it is, under ``variation`` (the episode's own stays set): where
+        another instruction would send the expert in this very scene (paired demos, ``recipes/diagnose.py``)."""
+        self.task._check_variation(variation)
         try:
-            for k in range(m):
-                v = (own + k) % self.task.num_variations
-                if v != self.variation:
-                    self.task.variation = v
-                    if not self._feasible(self.task.expert_keyframes(self.sim)):
-                        return False
-            return True
+            self.task.variation = int(variation)
+            return self.task.expert_keyframes(self.sim)
         finally:
             self.task.variation = self.variation
 

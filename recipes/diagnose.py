@@ -109,10 +109,10 @@ def diagnose_episode(policy, env, ds, ep, cfg: DictConfig, other_instructions: t
     tol = PlanTolerance()
     # variation-paired demos share a scene seed: the demo's variation is the seed's own plus an offset
     offset = (int(ep.variation) - env.scene_variation(ep.seed)) % env.task.num_variations
-    others_N3 = other_variation_labels(env, ep.seed, offset)
     refs = reference_states(env, ep.seed, offset)
     td = env.reset(TensorDict({K.EPISODE_SEED: torch.tensor([ep.seed]), K.VARIATION_OFFSET: torch.tensor([offset])},
                               batch_size=[]))
+    others_N3 = other_variation_labels(env)  # on the scene just placed, before the policy moves anything
     labels_N3 = rows[K.ACTION][K.POSITION]  # every keyframe's label: which one a recorded prediction lands nearest
     steps, off_at, why = [], None, None
     success = False
@@ -231,25 +231,15 @@ def condition_separation(policy, instructions: list[str]) -> dict | None:
     return out
 
 
-def other_variation_labels(env, seed: int, offset: int) -> torch.Tensor | None:
-    """The expert's keyframe positions ``[M, 3]`` on the demo's own scene (``seed`` under the variation ``offset``
-    after the seed's own) for every other variation of the task; None for a task with one variation.
+def other_variation_labels(env) -> torch.Tensor | None:
+    """The expert's keyframe positions ``[M, 3]`` on the scene ``env`` has placed, under every variation of the task
+    but the episode's own (``Env.expert_plan_under``); None for a task with one variation.
 
-    The other variations' plans are made on the placed scene itself (the task's expert under another variation, as
-    ``variations_per_scene`` checks them), not by resetting to ``seed`` under another offset: a reset places the
-    scene anew until *that* variation's plan is feasible, so its layout can differ from the demo's (then a miss that
-    lands on another variation's target, e.g. slide's blue third push start, which is yellow's first, read as
-    8-13 cm away from it). ``env`` is left reset to the demo's scene."""
-    env.reset_scene(seed, variation_offset=offset)
-    own, positions = env.task.variation, []
-    try:
-        for other in range(env.task.num_variations):
-            if other != own:
-                env.task.variation = other
-                positions += [np.asarray(kf.position, dtype=np.float32)
-                              for kf in env.task.expert_keyframes(env.sim)]
-    finally:
-        env.task.variation = own
+    Not from a reset to the demo's seed under another variation offset: a reset places the scene anew until *that*
+    variation's plan is feasible, so its layout can differ from the demo's (a miss on another variation's target,
+    e.g. slide's blue third push start, which is yellow's first, then read as 8-13 cm away from it)."""
+    positions = [np.asarray(kf.position, dtype=np.float32) for v in range(env.task.num_variations)
+                 if v != env.variation for kf in env.expert_plan_under(v)]
     return torch.from_numpy(np.stack(positions)) if positions else None
 
 

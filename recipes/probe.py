@@ -54,12 +54,16 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 
+def _demos_per_scene(cfg: DictConfig, task: str) -> int:
+    return demos_per_scene(variations_per_scene(cfg.data), get_task_class(task).num_variations)
+
+
 def make_buffer(cfg: DictConfig, tasks: list[str], settings: dict):
     """Training split (first ``demos_per_task`` demos, augmented batches) and validation split (the next
     ``val_demos``, keyframes only, unaugmented)."""
     n, v = int(cfg.demos_per_task), int(cfg.val_demos)
     for task in tasks if v else ():  # else the first held-out demo shares the last training demo's scene
-        m = demos_per_scene(variations_per_scene(cfg.data), get_task_class(task).num_variations)
+        m = _demos_per_scene(cfg, task)
         if n % m:
             raise ValueError(f"demos_per_task ({n}) must be a multiple of {task}'s {m} variations per scene "
                              f"(data.variations_per_scene) when val_demos ({v}) > 0, so that no held-out demo "
@@ -90,7 +94,7 @@ def training_scenes(cfg: DictConfig, tasks: list[str]) -> int:
     every task's evaluated scenes were trained on). Without pairing, one scene per demo. The closed loop on them runs
     each scene under its own variation (offset 0), a (scene, instruction) pair the training demos hold; the seeds
     after them are scenes the run never saw."""
-    m = max(demos_per_scene(variations_per_scene(cfg.data), get_task_class(t).num_variations) for t in tasks)
+    m = max(_demos_per_scene(cfg, t) for t in tasks)
     return -(-int(cfg.demos_per_task) // m)  # a last, partly paired scene was trained on under offset 0
 
 

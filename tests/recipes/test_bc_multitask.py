@@ -275,7 +275,7 @@ def test_diagnose_finds_other_variations_targets_on_the_demos_own_scene():
         assert env.task.variation_names[env.variation] in ("blue", "yellow")
         base = env.sim.body_pose(env.task.BASE)[0].copy()
         own_N3 = torch.tensor(np.stack([kf.position for kf in env.expert_plan]), dtype=torch.float32)
-        others_M3 = mod.other_variation_labels(env, seed, 0)
+        others_M3 = mod.other_variation_labels(env)
         assert others_M3.shape == (2 + 2 + 5, 3)  # the three other colours' paths: 2, 2 and 5 pushes
         gap_N = torch.cdist(own_N3, others_M3).min(dim=1).values
         assert gap_N[0] < 1e-5 and gap_N[2] < 1e-5 and gap_N[1] > 0.05  # first and third push starts shared
