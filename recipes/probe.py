@@ -121,6 +121,9 @@ def main(cfg: DictConfig) -> None:
     tasks = resolve_tasks(cfg.tasks)
     if float(cfg.minutes) <= 0:
         raise ValueError(f"minutes must be > 0, got {cfg.minutes}")
+    max_steps = cfg.get("steps")
+    if max_steps is not None and (not isinstance(max_steps, int) or isinstance(max_steps, bool) or max_steps <= 0):
+        raise ValueError(f"steps must be a positive integer or null (a wall-clock budget of minutes), got {max_steps!r}")
 
     model_cfg = model_config(cfg.model, cfg.data.cameras)
     settings = data_settings(cfg.data, model_cfg, cfg.train)
@@ -131,17 +134,21 @@ def main(cfg: DictConfig) -> None:
     model_cfg, actor, loss, tok_info = make_model(cfg, model_cfg, dataset, run_dir)
     optimizer = make_optimizer(cfg.train, loss)
     print(f"probe: {len(tasks)} tasks, {len(dataset)} training rows, {count_parameters(actor):,} parameters, "
-          f"{cfg.minutes} min")
+          + (f"{max_steps} steps" if max_steps else f"{cfg.minutes} min"))
 
-    budget = 60.0 * float(cfg.minutes)
+    # the budget is wall-clock seconds, or with `steps` a number of steps: the same learning curve on a slower or
+    # faster host (the host's speed drifts 1.5x between days; compare runs at equal steps)
+    clock = TrainingClock()
+    budget, spent, unit = ((float(max_steps), lambda: float(step), "steps") if max_steps else
+                           (60.0 * float(cfg.minutes), clock.seconds, "s"))
     loss.train()
     step, history, rounds = 0, [], []
-    round_starts = dagger.round_starts(budget)  # in seconds of training; rollouts do not count against it
-    clock = TrainingClock()
-    bar = tqdm(total=int(budget), desc="train (s)", disable=not cfg.progress,
-               bar_format="{l_bar}{bar}| {n:.0f}/{total}s")
-    while (elapsed := clock.seconds()) < budget:
-        if len(rounds) < len(round_starts) and elapsed >= round_starts[len(rounds)]:
+    round_starts = dagger.round_starts(budget)  # in training seconds or steps; rollouts do not count against it
+    bar = tqdm(total=int(budget), desc=f"train ({unit})", disable=not cfg.progress,
+               bar_format="{l_bar}{bar}| {n:.0f}/{total}" + unit)
+    while (done := spent()) < budget:
+        elapsed = clock.seconds()
+        if len(rounds) < len(round_starts) and done >= round_starts[len(rounds)]:
             clock.pause()
             path = run_dir / f"dagger_{len(rounds)}.pt"
             save_training_checkpoint(path, loss=loss, optimizer=optimizer, step=step, cfg=model_cfg, run_cfg=cfg,
@@ -154,10 +161,10 @@ def main(cfg: DictConfig) -> None:
             dataset = MixedDataset(demos, rows, dagger.ratio)
             clock.resume()
             continue
-        lr = learning_rate(cfg.train, step, elapsed / budget)
+        lr = learning_rate(cfg.train, step, done / budget)
         total, losses = train_step(loss, optimizer, dataset.sample(), lr)
         step += 1
-        bar.n = min(elapsed, budget)
+        bar.n = min(spent(), budget)
         bar.refresh()
         if step % int(cfg.train.log_every) == 0:
             point = {"step": step, "seconds": round(elapsed, 1), "loss": round(float(total), 4)} | {
@@ -171,7 +178,8 @@ def main(cfg: DictConfig) -> None:
                              sampler_generator=None, metrics={"history": history})
 
     result = {
-        "tasks": tasks, "seed": int(cfg.seed), "minutes": float(cfg.minutes), "steps": step,
+        "tasks": tasks, "seed": int(cfg.seed), "minutes": float(cfg.minutes),
+        "max_steps": max_steps, "steps": step,
         "samples_per_second": round(step * int(cfg.train.batch_size) / train_seconds, 2),
         "step_ms": round(1000 * train_seconds / max(step, 1), 1),
         "train": action_accuracy(actor, train_rows),

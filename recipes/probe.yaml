@@ -5,6 +5,8 @@
 # like NSactorConfig (e.g. +model.overrides.fine.half_size=0.2, +model.overrides.heads.pool=max).
 tasks: [slide_block_to_color_target]  # a list, 'train' (the ten paper tasks) or 'all'
 minutes: 2                    # wall-clock budget of the training loop (demo collection and evaluation excluded)
+steps: null                   # a budget of training steps instead (the cosine schedule over steps; minutes ignored):
+                              # runs on hosts of different speed compare at equal steps
 seed: 0                       # training seed (model init, sampling, augmentation)
 out: probe.json               # the result JSON; the checkpoint goes beside it (<out stem>.pt)
 demos_per_task: 10            # training demos per task (the first ones of the demo seed, as bc_multitask's)

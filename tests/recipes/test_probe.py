@@ -9,9 +9,9 @@ ROOT = Path(__file__).resolve().parents[2]
 HEADS = {"trans_1cm", "trans_2cm", "rot_5deg", "rot_10deg", "gripper", "collision"}
 
 
-def _probe(tmp_path, minutes="0.05"):
+def _probe(tmp_path, minutes="0.05", *extra):
     return subprocess.run(
-        [sys.executable, "recipes/probe.py", "tasks=[phone_on_base]", f"minutes={minutes}", "seed=4",
+        [sys.executable, "recipes/probe.py", "tasks=[phone_on_base]", f"minutes={minutes}", *extra, "seed=4",
          f"out={tmp_path / 'p.json'}", f"data.root={tmp_path / 'data'}", "demos_per_task=2", "val_demos=1",
          "data.image_size=64", "data.nerf_views=2", "data.nerf_image_size=16", "data.augment_every=0",
          "tokenizer.pretrain_steps=3", "tokenizer.batch_size=4", "train.batch_size=2", "train.warmup_steps=1",
@@ -20,10 +20,11 @@ def _probe(tmp_path, minutes="0.05"):
 
 
 def test_probe_writes_the_documented_json(tmp_path):
-    proc = _probe(tmp_path)
+    # a step budget (minutes then ignored: 0.0001 min would end the loop after the first step)
+    proc = _probe(tmp_path, "0.0001", "steps=5")
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
     r = json.loads((tmp_path / "p.json").read_text())
-    assert r["steps"] >= 1 and r["samples_per_second"] > 0
+    assert r["steps"] == 5 and r["max_steps"] == 5 and r["samples_per_second"] > 0
     for split in ("train", "val"):
         assert HEADS <= set(r[split]), r[split]
         assert all(0.0 <= r[split][k] <= 1.0 for k in HEADS)
@@ -41,6 +42,8 @@ def test_probe_writes_the_documented_json(tmp_path):
 def test_probe_refuses_a_non_positive_budget(tmp_path):
     proc = _probe(tmp_path, minutes="0")
     assert proc.returncode != 0 and "minutes must be > 0, got 0" in proc.stderr
+    proc = _probe(tmp_path, "1", "steps=0")
+    assert proc.returncode != 0 and "steps must be a positive integer or null" in proc.stderr and "got 0" in proc.stderr
 
 
 def test_probe_refuses_held_out_demos_that_would_share_a_paired_training_scene(tmp_path):
