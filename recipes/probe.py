@@ -137,7 +137,7 @@ def main(cfg: DictConfig) -> None:
           + (f"{max_steps} steps" if max_steps else f"{cfg.minutes} min"))
 
     # the budget is wall-clock seconds, or with `steps` a number of steps: the same learning curve on a slower or
-    # faster host (the host's speed drifts 1.5x between days; compare runs at equal steps)
+    # faster host (its speed moved 2.5x within one session, experiments section 16; compare runs at equal steps)
     clock = TrainingClock()
     budget, spent, unit = ((float(max_steps), lambda: float(step), "steps") if max_steps else
                            (60.0 * float(cfg.minutes), clock.seconds, "s"))
