@@ -580,6 +580,13 @@ def model_config(model_cfg: DictConfig, cameras) -> NSactorConfig:
     return NSactorConfig.from_dict(base)
 
 
+def budget_fraction(step: int, max_steps: int | None, seconds: float, max_seconds: float | None) -> float:
+    """How much of a training budget is spent: the larger of ``step / max_steps`` and ``seconds / max_seconds``, each
+    counted only when its limit is set (None: no limit), so the schedule follows whichever runs out first; 1 or more
+    means the budget is spent. Shared by ``bc_multitask`` (steps and a clock) and ``probe`` (steps or a clock)."""
+    return max(step / max_steps if max_steps else 0.0, seconds / max_seconds if max_seconds else 0.0)
+
+
 def learning_rate(train_cfg: DictConfig, step: int, progress: float) -> float:
     """Linear warm-up over ``warmup_steps``, then constant or cosine decay to zero over ``progress`` in [0, 1]
     (the fraction of the step budget, or of the wall-clock budget of a probe); a pure function, so resuming needs no

@@ -29,6 +29,7 @@ from nsactor.agents.training import (
     DaggerConfig,
     MixedDataset,
     TrainingClock,
+    budget_fraction,
     build_agent,
     data_parallel,
     data_settings,
@@ -178,7 +179,7 @@ def main(cfg: DictConfig) -> None:
     clock = TrainingClock(metrics.get("train_seconds", 0.0))
 
     def progress() -> float:
-        return max(step / steps, clock.seconds() / budget_s if budget_s else 0.0)
+        return budget_fraction(step, steps, clock.seconds(), budget_s)
 
     round_starts = dagger.round_starts(1.0)
     while step < steps and not ctx.any(budget_s is not None and clock.seconds() >= budget_s):

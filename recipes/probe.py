@@ -31,6 +31,7 @@ from nsactor.agents.training import (
     MixedDataset,
     TrainingClock,
     action_accuracy,
+    budget_fraction,
     build_agent,
     data_settings,
     dataset_for_training,
@@ -139,15 +140,14 @@ def main(cfg: DictConfig) -> None:
     # the budget is wall-clock seconds, or with `steps` a number of steps: the same learning curve on a slower or
     # faster host (its speed moved 2.5x within one session, experiments section 16; compare runs at equal steps)
     clock = TrainingClock()
-    budget, spent, unit = ((float(max_steps), lambda: float(step), "steps") if max_steps else
-                           (60.0 * float(cfg.minutes), clock.seconds, "s"))
+    max_seconds = None if max_steps else 60.0 * float(cfg.minutes)
     loss.train()
     step, history, rounds = 0, [], []
-    round_starts = dagger.round_starts(budget)  # in training seconds or steps; rollouts do not count against it
-    bar = tqdm(total=int(budget), desc=f"train ({unit})", disable=not cfg.progress,
+    round_starts = dagger.round_starts(1.0)  # fractions of the budget; rollouts do not count against it
+    total_units, unit = (max_steps, "steps") if max_steps else (int(max_seconds), "s")
+    bar = tqdm(total=total_units, desc=f"train ({unit})", disable=not cfg.progress,
                bar_format="{l_bar}{bar}| {n:.0f}/{total}" + unit)
-    while (done := spent()) < budget:
-        elapsed = clock.seconds()
+    while (done := budget_fraction(step, max_steps, elapsed := clock.seconds(), max_seconds)) < 1.0:
         if len(rounds) < len(round_starts) and done >= round_starts[len(rounds)]:
             clock.pause()
             path = run_dir / f"dagger_{len(rounds)}.pt"
@@ -161,10 +161,10 @@ def main(cfg: DictConfig) -> None:
             dataset = MixedDataset(demos, rows, dagger.ratio)
             clock.resume()
             continue
-        lr = learning_rate(cfg.train, step, done / budget)
+        lr = learning_rate(cfg.train, step, done)
         total, losses = train_step(loss, optimizer, dataset.sample(), lr)
         step += 1
-        bar.n = min(spent(), budget)
+        bar.n = min(step if max_steps else clock.seconds(), total_units)
         bar.refresh()
         if step % int(cfg.train.log_every) == 0:
             point = {"step": step, "seconds": round(elapsed, 1), "loss": round(float(total), 4)} | {

@@ -3,7 +3,7 @@
 import pytest
 import torch
 from nsactor.agents.nsactor import LOSS_KEYS
-from nsactor.agents.training import learning_rate, train_step
+from nsactor.agents.training import budget_fraction, learning_rate, train_step
 from omegaconf import OmegaConf
 from tensordict import TensorDict
 
@@ -30,6 +30,14 @@ def test_train_step_updates_and_stops_on_a_non_finite_loss():
     with pytest.raises(FloatingPointError, match="diverged.*lower train.lr"):
         train_step(bad, opt, None, lr=0.1)
     assert float(bad.w) == 1.0  # no step was taken
+
+
+def test_budget_fraction_follows_whichever_limit_runs_out_first():
+    assert budget_fraction(50, 100, 30.0, 60.0) == pytest.approx(0.5)
+    assert budget_fraction(80, 100, 30.0, 60.0) == pytest.approx(0.8)  # the steps run out first
+    assert budget_fraction(10, 100, 54.0, 60.0) == pytest.approx(0.9)  # the clock does
+    assert budget_fraction(100, None, 30.0, 60.0) == pytest.approx(0.5)  # no step limit (probe with minutes)
+    assert budget_fraction(25, 100, 1e6, None) == pytest.approx(0.25)  # no clock (probe with steps)
 
 
 def test_learning_rate_warms_up_then_decays():
