@@ -495,8 +495,7 @@ class NSactorNet(nn.Module):
         if self.cfg.token_mode == "hard":  # the argmax code's embedding; gradient as if soft (straight-through)
             hard = F.one_hot(probs.argmax(-1), probs.shape[-1]).to(probs)
             probs = hard + probs - probs.detach()
-        probs_per_scale = q.split_scales(probs)
-        f_hat = q.soft_teacher_input_and_fhat(probs_per_scale).f_hat_BChw
+        f_hat = q.soft_fhat(probs)
         decoded = self.tokenizer.fhat_to_images(f_hat, clamp=False)
         v_ns = self.expander(decoded)
         targets = torch.cat([i.reshape(i.shape[0], -1) for i in teacher.indices], dim=1)

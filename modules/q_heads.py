@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
+from nsactor.modules.conv import PointwiseConv3d
 from nsactor.modules.conventions import NUM_ROTATION_BINS
 from torch import nn
 
@@ -208,7 +209,7 @@ class QHeads(nn.Module):
         c, h = cfg.in_channels, cfg.hidden
         self.trans = nn.ModuleList(
             nn.Sequential(
-                nn.Conv3d(c, cfg.trans_hidden, 1),
+                PointwiseConv3d(c, cfg.trans_hidden),  # a channel matmul on the channels-last volume (conv.py)
                 nn.LeakyReLU(0.02),  # PerAct's LRELU_SLOPE
                 nn.Conv3d(cfg.trans_hidden, 1, 3, padding=1),
             )

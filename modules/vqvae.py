@@ -600,18 +600,32 @@ class MultiScaleQuantizer(nn.Module):
         _, residuals = self._quantize_no_grad(f_BChw)
         return residuals
 
-    def _quantize_no_grad(self, f_BChw: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+    def _quantize_no_grad(self, f_BChw: torch.Tensor, accumulate: bool = False):
+        """``(indices, residuals)``; with ``accumulate`` also ``(x_BLCv_wo_first_l, f_hat_BChw)`` as
+        :meth:`_accumulate` of those indices returns them: the same lifted maps summed in the same order, so the values
+        are identical, without lifting every scale a second time."""
         self._check_f(f_BChw)
         f_rest = f_BChw.detach().float().clone()
         B = f_rest.shape[0]
-        indices, residuals = [], []
+        f_hat = torch.zeros_like(f_rest) if accumulate else None
+        indices, residuals, next_inputs = [], [], []
         for si, pn in enumerate(self.patch_nums):
             rest_NC = rearrange(self._area(f_rest, pn), "b c h w -> (b h w) c")
             idx_Bhw = self._nearest_code(rest_NC).view(B, pn, pn)
-            f_rest = f_rest - self._lift(self.indices_to_embedding(idx_Bhw), si)
+            lifted = self._lift(self.indices_to_embedding(idx_Bhw).float(), si)
+            f_rest = f_rest - lifted
             indices.append(idx_Bhw)
             residuals.append(rest_NC)
+            if accumulate:
+                f_hat = f_hat + lifted
+                if si < self.num_scales - 1:
+                    next_inputs.append(rearrange(self._area(f_hat, self.patch_nums[si + 1]), "b c h w -> b (h w) c"))
+        if accumulate:
+            return indices, residuals, torch.cat(next_inputs, dim=1), f_hat
         return indices, residuals
+
+    def _codes_train(self) -> bool:
+        return self.embedding.weight.requires_grad or any(p.requires_grad for p in self.quant_resi.parameters())
 
     def indices_to_fhat(self, indices: Sequence[torch.Tensor]) -> torch.Tensor:
         """All scales' code maps summed into the full-resolution ``f_hat_BChw`` (VAR ``embed_to_fhat``)."""
@@ -643,6 +657,21 @@ class MultiScaleQuantizer(nn.Module):
         x, f_hat = self._accumulate([self.probs_to_embedding(p) for p in probs_per_scale])
         return SoftTeacherInput(x, f_hat)
 
+    def soft_fhat(self, probs_BLV: torch.Tensor) -> torch.Tensor:
+        """``f_hat_BChw`` of :meth:`soft_teacher_input_and_fhat` from the probabilities of all L tokens at once
+        ``[B, L, V]``: one ``probs @ codebook`` product for every scale and no teacher-forcing input (what the policy's
+        refinement reads), so fewer and larger calls forward and backward. Equal to float32 rounding (tested)."""
+        if probs_BLV.dim() != 3 or probs_BLV.shape[1:] != (sum(p * p for p in self.patch_nums), self.vocab_size):
+            raise ValueError(f"probs must be [B, {sum(p * p for p in self.patch_nums)}, {self.vocab_size}], got shape "
+                             f"{tuple(probs_BLV.shape)}")
+        h_BLC = (probs_BLV @ self.embedding.weight).float()
+        f_hat = None
+        for si, h_BlC in enumerate(self.split_scales(h_BLC)):
+            pn = self.patch_nums[si]
+            lifted = self._lift(rearrange(h_BlC, "b (h w) c -> b c h w", h=pn, w=pn), si)
+            f_hat = lifted if f_hat is None else f_hat + lifted
+        return f_hat
+
     def encode_teacher_input(self, f_BChw: torch.Tensor) -> TeacherInput:
         """Quantize continuous features and build the teacher-forcing input with a straight-through gradient.
 
@@ -654,8 +683,12 @@ class MultiScaleQuantizer(nn.Module):
         map producer upstream of a frozen tokenizer encoder learn from the transformer's loss.
         """
         self._check_f(f_BChw)
-        indices = self.f_to_indices(f_BChw)
-        x_hard, f_hat_hard = self._accumulate([self.indices_to_embedding(i) for i in indices])
+        if self._codes_train():  # the codes and phi learn: x_hard and f_hat_hard carry their gradient
+            indices = self.f_to_indices(f_BChw)
+            x_hard, f_hat_hard = self._accumulate([self.indices_to_embedding(i) for i in indices])
+        else:  # frozen (NSactor's tokenizer): one pass, the lifted maps of the quantization reused
+            with torch.no_grad():
+                indices, _, x_hard, f_hat_hard = self._quantize_no_grad(f_BChw, accumulate=True)
         f = f_BChw.float()
         st = [rearrange(self._area(f, pn), "b c h w -> b (h w) c") for pn in self.patch_nums[1:]]
         st_BLC = torch.cat(st, dim=1)

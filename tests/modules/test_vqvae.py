@@ -319,6 +319,43 @@ def test_encode_teacher_input_is_straight_through(quant_and_f):
     assert torch.allclose(grad_fhat, torch.ones_like(grad_fhat))
 
 
+def test_frozen_codes_take_one_pass_with_the_same_teacher_input(quant_and_f):
+    q, f = quant_and_f
+    f = f.clone().requires_grad_(True)
+    assert q._codes_train()
+    trainable = q.encode_teacher_input(f)
+    try:
+        q.requires_grad_(False)  # as NSactor freezes its tokenizer: the one-pass path
+        assert not q._codes_train()
+        frozen = q.encode_teacher_input(f)
+    finally:
+        q.requires_grad_(True)
+    assert all(torch.equal(a, b) for a, b in zip(frozen.indices, trainable.indices, strict=True))
+    assert torch.equal(frozen.x_BLCv_wo_first_l, trainable.x_BLCv_wo_first_l)
+    assert torch.equal(frozen.f_hat_BChw, trainable.f_hat_BChw)
+    assert not frozen.x_BLCv_wo_first_l.detach().requires_grad
+    w = torch.randn_like(trainable.x_BLCv_wo_first_l)
+    (g_frozen,) = torch.autograd.grad((frozen.x_BLCv_wo_first_l * w).sum(), f)
+    (g_trainable,) = torch.autograd.grad((trainable.x_BLCv_wo_first_l * w).sum(), f)
+    assert torch.allclose(g_frozen, g_trainable, atol=1e-6)  # the straight-through gradient is the same
+
+
+def test_soft_fhat_of_all_tokens_equals_the_per_scale_path_with_gradients(quant_and_f):
+    q, _ = quant_and_f
+    torch.manual_seed(0)
+    logits = torch.randn(3, q.num_tokens, q.vocab_size, requires_grad=True)
+    probs = logits.softmax(-1)
+    f_hat = q.soft_fhat(probs)
+    ref = q.soft_teacher_input_and_fhat(q.split_scales(probs)).f_hat_BChw
+    assert f_hat.shape == ref.shape and torch.allclose(f_hat, ref, atol=1e-5)
+    w = torch.randn_like(ref)
+    (g,) = torch.autograd.grad((f_hat * w).sum(), logits, retain_graph=True)
+    (g_ref,) = torch.autograd.grad((ref * w).sum(), logits)
+    assert torch.allclose(g, g_ref, atol=1e-5) and g.abs().sum() > 0
+    with pytest.raises(ValueError, match="probs must be"):
+        q.soft_fhat(probs[:, 1:])
+
+
 def test_training_forward_losses_gradients_and_ema(cpu_vqvae):
     q = MultiScaleQuantizer(64, 4, (1, 2, 4), beta=0.25)
     f = torch.randn(2, 4, 4, 4, requires_grad=True)
