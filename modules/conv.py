@@ -17,8 +17,9 @@ channels-last volume the same convolution is a matmul over the channel axis of a
 Measured on the 2-core host at ``[8, 16, 16^3] -> 16`` (forward + backward, one thread, medians of 15 interleaved
 calls): 15.6 ms native, 8.6 ms ``mkldnn_convolution``, 1.6 ms as ``F.linear``; in the whole default training step,
 where the two translation heads' channel mixes are such convolutions, 360-382 -> 330-339 ms (one thread, three
-interleaved runs beside other work). With 8 input channels (the UNets' 1x1x1 output layers) the matmul was no
-faster (8.6 / 6.3 ms, and the whole step not faster), so those keep ``Conv3d``. The output is channels-last, which is
+interleaved runs beside other work). With 8 input channels (the UNets' 1x1x1 output layers) the layer alone read
+8.6 ms native against 6.3 ms as a matmul, but the whole step with those layers converted too was not faster (368 / 369
+ms, one thread), so they keep ``Conv3d``. The output is channels-last, which is
 what the translation head's next layer reads without a copy.
 """
 
