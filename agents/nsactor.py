@@ -131,6 +131,9 @@ class NSactorConfig:
         unet_channels: the UNets' per-level widths (GNFactor 8/16/32/64).
         voxel_features: ``"peract"`` (xyz in metres, rgb [0, 1], occupancy, index) or ``"local"`` (position inside
             the voxel, rgb [-1, 1], occupancy, index): see :mod:`nsactor.modules.voxelizer`.
+        voxel_colour: how a voxel's colour pools its points, ``"mean"`` (PerAct) or ``"saturation"`` (saturated
+            points weigh more, so a small coloured part tints its voxel): :class:`~nsactor.modules.voxelizer.
+            VoxelizerConfig`'s ``colour``; both levels and the bird's-eye map read the result.
         cond_dim: size of the FiLM condition ``MLP(lang, proprio)`` fed to every encoder level (0: unconditioned
             encoders; the heads still see language and proprio).
         fine: the fine translation level (:class:`FineLevelConfig`; ``grid_size=0`` for a single level).
@@ -176,6 +179,7 @@ class NSactorConfig:
     feature_channels: int = 128
     unet_channels: tuple[int, int, int, int] = (8, 16, 32, 64)
     voxel_features: str = "peract"
+    voxel_colour: str = "mean"
     cond_dim: int = 128
     fine: FineLevelConfig = field(default_factory=FineLevelConfig)
     map_size: int = 256
@@ -238,7 +242,7 @@ class NSactorConfig:
         # the heads' sizes are the model's, whatever a config file says
         self.heads = replace(self.heads, in_channels=self.feature_channels, grid_sizes=levels, lang_dim=self.lang_dim,
                              proprio_dim=proprio.out_dim)
-        VoxelizerConfig(grid_size=self.grid_size, bounds=self.bounds, features=self.voxel_features)  # validates
+        self.voxelizer_config()  # validates voxel_features and voxel_colour
 
     @property
     def levels(self) -> tuple[int, ...]:
@@ -307,7 +311,8 @@ class NSactorConfig:
 
     # --- derived module configs ----------------------------------------------------------
     def voxelizer_config(self, level: int = 0) -> VoxelizerConfig:
-        return VoxelizerConfig(grid_size=self.levels[level], bounds=self.bounds, features=self.voxel_features)
+        return VoxelizerConfig(grid_size=self.levels[level], bounds=self.bounds, features=self.voxel_features,
+                               colour=self.voxel_colour)
 
     def lang_whitening_config(self) -> VocabularyWhiteningConfig:
         return VocabularyWhiteningConfig(dim=self.lang_dim, shrink=float(self.lang_whiten_shrink))

@@ -24,6 +24,14 @@ in the world, so a crop around any point of the scene looks the same to the enco
 absolute-position channels let a conv net key on where instead of what, ``learning-notes.md`` section 4), while the
 in-voxel offsets keep the sub-voxel geometry.
 
+**Colour pooling** (``VoxelizerConfig.colour``). PerAct's scatter-mean (``"mean"``, both presets' default) averages a
+small coloured part into the grey of what surrounds it: in ``turn_tap``'s 6.25 cm coarse voxels the red (left) and
+blue (right) handle caps, 1.6 cm wide, leave both handle voxels the same grey ((0.65, 0.67, 0.70) and (0.62, 0.64,
+0.67) in [0, 1] on held-out scene 1000, measured), so the level that picks the handle cannot see which is which.
+``"saturation"`` weights each point's colour by its saturation ``max(rgb) - min(rgb)`` plus a floor (0.05: a grey
+point's weight), so a few coloured points tint their voxel (a cap point weighs ~0.8, a chrome one ~0.1) while a voxel
+of one colour, coloured or grey, reads exactly as under the mean.
+
 **Boxes.** ``forward(..., boxes_B6=...)`` voxelizes each batch item in its own axis-aligned box ``(min xyz, max
 xyz)``: the fine level of the coarse-to-fine cascade re-voxelizes the point cloud in a small cube around the coarse
 level's choice (C2F-ARM).
@@ -61,6 +69,7 @@ RGB_CHANNELS = slice(3, 6)
 OCCUPANCY_CHANNEL = 6
 INDEX_CHANNELS = slice(7, 10)
 VOXEL_FEATURES = ("peract", "local")
+VOXEL_COLOURS = ("mean", "saturation")
 
 
 @dataclass
@@ -72,15 +81,25 @@ class VoxelizerConfig:
         bounds: scene box ``(x_min, y_min, z_min, x_max, y_max, z_max)`` in metres, world frame (the default box
             when ``forward`` is not given per-item boxes).
         features: channel layout, ``"peract"`` or ``"local"`` (module docstring).
+        colour: how a voxel's colour channels pool its points: ``"mean"`` (PerAct's scatter-mean) or
+            ``"saturation"`` (a mean weighted by each point's saturation ``max(rgb) - min(rgb)`` plus
+            ``saturation_floor``, module docstring). A voxel of one colour reads the same either way.
+        saturation_floor: the weight of a grey point (saturation 0) under ``colour="saturation"``, > 0.
     """
 
     grid_size: int = 100
     bounds: tuple[float, float, float, float, float, float] = SCENE_BOUNDS
     features: str = "peract"
+    colour: str = "mean"
+    saturation_floor: float = 0.05
 
     def __post_init__(self):
         if self.features not in VOXEL_FEATURES:
             raise ValueError(f"features must be one of {VOXEL_FEATURES}, got {self.features!r}")
+        if self.colour not in VOXEL_COLOURS:
+            raise ValueError(f"colour must be one of {VOXEL_COLOURS}, got {self.colour!r}")
+        if not self.saturation_floor > 0:
+            raise ValueError(f"saturation_floor must be > 0, got {self.saturation_floor!r}")
         if not isinstance(self.grid_size, int) or self.grid_size < 2:
             raise ValueError(f"grid_size must be an int >= 2, got {self.grid_size!r}")
         if len(self.bounds) != 6:
@@ -188,28 +207,40 @@ class Voxelizer(nn.Module):
         denom_M3 = denom_B13[:, 0].expand(B, 3)[b_M]
         rel_M3 = (p[b_M, n_M] - lo_M3) / denom_M3
         idx_M3 = torch.floor(rel_M3).clamp_(0, d - 1)
+        rgb_M3 = colors_BN3[b_M, n_M].float()
         if self.cfg.features == "local":
             # position inside the voxel, [-1, 1]; colours [-1, 1]
             pos_M3 = ((rel_M3 - idx_M3) * 2.0 - 1.0).float()
-            col_M3 = colors_BN3[b_M, n_M].float() * 2.0 - 1.0
+            col_M3 = rgb_M3 * 2.0 - 1.0
         else:
-            pos_M3, col_M3 = points_BN3[b_M, n_M].float(), colors_BN3[b_M, n_M].float()
+            pos_M3, col_M3 = points_BN3[b_M, n_M].float(), rgb_M3
         idx_M3 = idx_M3.long()
         n_vox = d**3
         target_M = b_M * n_vox + (idx_M3[:, 0] * d + idx_M3[:, 1]) * d + idx_M3[:, 2]
 
         # One row of 7 sums (xyz, rgb, count) per voxel of every item: the result is already channels-last.
         # (a flat index_add_ with one index per value: 2.7x faster than adding 7-wide rows, measured)
-        rows = torch.zeros(B * n_vox * 7, dtype=torch.float32, device=dev)
-        values_M7 = torch.cat([pos_M3, col_M3, torch.ones(len(b_M), 1, device=dev)], dim=-1)
-        target_M7 = target_M.unsqueeze(-1) * 7 + torch.arange(7, device=dev)
-        rows.index_add_(0, target_M7.reshape(-1), values_M7.reshape(-1))
-        rows = rows.view(B * n_vox, 7)
+        # colour="saturation" adds an eighth sum, the colour weights, and sums weighted colours.
+        columns = [pos_M3, col_M3, torch.ones(len(b_M), 1, device=dev)]
+        if self.cfg.colour == "saturation":
+            lo_M, hi_M = torch.aminmax(rgb_M3, dim=-1)
+            w_M1 = (hi_M - lo_M).unsqueeze(-1) + self.cfg.saturation_floor
+            columns = [pos_M3, col_M3 * w_M1, columns[2], w_M1]
+        width = 7 + (self.cfg.colour == "saturation")
+        rows = torch.zeros(B * n_vox * width, dtype=torch.float32, device=dev)
+        values_MW = torch.cat(columns, dim=-1)
+        target_MW = target_M.unsqueeze(-1) * width + torch.arange(width, device=dev)
+        rows.index_add_(0, target_MW.reshape(-1), values_MW.reshape(-1))
 
-        sums_BV7 = rows.view(B, n_vox, 7)
-        count_BV1 = sums_BV7[..., 6:7]
+        sums_BVW = rows.view(B, n_vox, width)
+        count_BV1 = sums_BVW[..., 6:7]
         out = torch.empty(B, n_vox, NUM_VOXEL_CHANNELS, dtype=torch.float32, device=dev)
-        out[..., :6] = sums_BV7[..., :6] / count_BV1.clamp(min=1.0)
+        out[..., :3] = sums_BVW[..., :3] / count_BV1.clamp(min=1.0)
+        if width == 8:  # empty voxels: weight sum 0, colour 0 as under "mean"
+            weight_BV1 = sums_BVW[..., 7:8]
+            out[..., 3:6] = sums_BVW[..., 3:6] / torch.where(weight_BV1 > 0, weight_BV1, 1.0)
+        else:
+            out[..., 3:6] = sums_BVW[..., 3:6] / count_BV1.clamp(min=1.0)
         out[..., 6:7] = count_BV1.clamp(max=1.0)  # counts are integers >= 0, so this is the occupancy
         index = self.index_grid_3DDD * 2.0 - 1.0 if self.cfg.features == "local" else self.index_grid_3DDD
         out[..., 7:10] = index.reshape(3, n_vox).T

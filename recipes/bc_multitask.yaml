@@ -45,7 +45,11 @@ model:                        # -> nsactor.agents.training.model_config
                               # training vocabulary (experiments section 9: 30.8% with it, 29.0 +- 2.0 without; off);
                               # +model.overrides.time_octaves=0: PerAct's raw time input only (the cpu preset codes it
                               # in 4 octaves since 34cd43d: 38.6 +- 0.8% against 29.0 +- 2.0 at 10k steps, two
-                              # seeds each, experiments section 10)
+                              # seeds each, experiments section 10);
+                              # +model.overrides.voxel_colour=saturation: voxel colours weighted by each point's
+                              # saturation, so a small coloured part tints its voxel (tap's caps: held-out 95.0
+                              # against 80.0% over three single-task seeds, experiments section 18; off here, the
+                              # ten-task default is not measured with it)
 
 train:                        # -> the training loop
   steps: 14000                # at most this many steps (the cosine schedule runs over steps or minutes, whichever

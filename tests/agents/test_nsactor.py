@@ -392,3 +392,15 @@ def test_time_octaves_feed_the_condition_and_heads_and_round_trip(demos, encoder
     assert gap(actor.net) > 3 * gap(raw.net)
     with pytest.raises(ValueError, match="time_octaves must be an int in"):
         NSactorConfig.cpu(time_octaves=-2)
+
+
+def test_voxel_colour_reaches_both_levels_and_older_configs_read_mean():
+    cfg = NSactorConfig.cpu(voxel_colour="saturation")
+    net = NSactorNet(cfg)
+    assert net.voxelizer.cfg.colour == "saturation" and net.fine_voxelizer.cfg.colour == "saturation"
+    assert NSactorConfig.from_dict(cfg.to_dict()).voxel_colour == "saturation"
+    older = cfg.to_dict()
+    del older["voxel_colour"]  # a checkpoint's config from before the option pooled colours by the mean
+    assert NSactorConfig.from_dict(older).voxel_colour == "mean"
+    with pytest.raises(ValueError, match="colour must be one of"):
+        NSactorConfig.cpu(voxel_colour="max")

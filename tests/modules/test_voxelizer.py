@@ -105,3 +105,39 @@ def test_bad_inputs():
         VoxelizerConfig(grid_size=1)
     with pytest.raises(ValueError, match="min < max"):
         VoxelizerConfig(bounds=(0, 0, 0, 1, -1, 1))
+
+
+@pytest.mark.parametrize("features", ["local", "peract"])
+def test_saturation_colour_tints_a_voxel_with_a_small_coloured_part(features):
+    """colour="saturation": a voxel of one colour (grey or coloured) and every non-colour channel read exactly as under
+    the mean; one red point among nine grey ones tints its voxel far more than the mean does."""
+    mean = Voxelizer(VoxelizerConfig(grid_size=D, bounds=BOX, features=features))
+    sat = Voxelizer(VoxelizerConfig(grid_size=D, bounds=BOX, features=features, colour="saturation"))
+    a, b = _centre(1, 2, 3), _centre(6, 6, 6)
+    offsets = np.linspace(-0.04, 0.04, 10)[:, None] * np.array([1.0, 0.5, -0.7])
+    pts = np.concatenate([a + offsets, b + offsets, [_centre(8, 1, 1)] * 3])
+    grey, red = [0.72, 0.74, 0.78], [0.85, 0.12, 0.10]
+    cols = np.array([grey] * 9 + [red] + [red] * 10 + [[0.2, 0.9, 0.3], [0.2, 0.9, 0.3], [0.6, 0.6, 0.6]])
+    p = torch.tensor(pts, dtype=torch.float32)[None]
+    c = torch.tensor(cols, dtype=torch.float32)[None]
+    vm, vs = mean(p, c)[0], sat(p, c)[0]
+    keep = [i for i in range(10) if i not in range(RGB_CHANNELS.start, RGB_CHANNELS.stop)]
+    torch.testing.assert_close(vs[keep], vm[keep])  # positions, occupancy, index untouched
+    torch.testing.assert_close(vs[RGB_CHANNELS, 6, 6, 6], vm[RGB_CHANNELS, 6, 6, 6])  # all red: the same red
+    empty = vm[OCCUPANCY_CHANNEL] == 0
+    assert bool((vs[RGB_CHANNELS][:, empty] == 0).all())
+    to01 = (lambda x: (x + 1) / 2) if features == "local" else (lambda x: x)
+    r_mean, r_sat = to01(vm[RGB_CHANNELS, 1, 2, 3]), to01(vs[RGB_CHANNELS, 1, 2, 3])
+    # the mean: red - blue 0.1 * 0.75 - 0.9 * 0.06 = 0.021; weighted, the red point weighs 0.78 against 9 x 0.11
+    assert float(r_mean[0] - r_mean[2]) < 0.03
+    w_red, w_grey = 0.75 + 0.05, 0.06 + 0.05
+    expect = (w_red * torch.tensor(red) + 9 * w_grey * torch.tensor(grey)) / (w_red + 9 * w_grey)
+    torch.testing.assert_close(r_sat, expect, atol=1e-5, rtol=1e-5)
+    assert float(r_sat[0] - r_sat[2]) > 0.25  # 0.30: the cap tints the voxel
+
+
+def test_bad_colour_settings():
+    with pytest.raises(ValueError, match="colour must be one of"):
+        VoxelizerConfig(colour="max")
+    with pytest.raises(ValueError, match="saturation_floor must be > 0"):
+        VoxelizerConfig(colour="saturation", saturation_floor=0.0)
