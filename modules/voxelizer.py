@@ -220,27 +220,29 @@ class Voxelizer(nn.Module):
 
         # One row of 7 sums (xyz, rgb, count) per voxel of every item: the result is already channels-last.
         # (a flat index_add_ with one index per value: 2.7x faster than adding 7-wide rows, measured)
-        # colour="saturation" adds an eighth sum, the colour weights, and sums weighted colours.
-        columns = [pos_M3, col_M3, torch.ones(len(b_M), 1, device=dev)]
-        if self.cfg.colour == "saturation":
+        # colour="saturation" sums weighted colours and adds an eighth sum, the colour weights.
+        ones_M1 = torch.ones(len(b_M), 1, device=dev)
+        weighted = self.cfg.colour == "saturation"
+        if weighted:
             lo_M, hi_M = torch.aminmax(rgb_M3, dim=-1)
             w_M1 = (hi_M - lo_M).unsqueeze(-1) + self.cfg.saturation_floor
-            columns = [pos_M3, col_M3 * w_M1, columns[2], w_M1]
-        width = 7 + (self.cfg.colour == "saturation")
+            values_MW = torch.cat([pos_M3, col_M3 * w_M1, ones_M1, w_M1], dim=-1)
+        else:
+            values_MW = torch.cat([pos_M3, col_M3, ones_M1], dim=-1)
+        width = values_MW.shape[-1]
         rows = torch.zeros(B * n_vox * width, dtype=torch.float32, device=dev)
-        values_MW = torch.cat(columns, dim=-1)
         target_MW = target_M.unsqueeze(-1) * width + torch.arange(width, device=dev)
         rows.index_add_(0, target_MW.reshape(-1), values_MW.reshape(-1))
 
         sums_BVW = rows.view(B, n_vox, width)
         count_BV1 = sums_BVW[..., 6:7]
         out = torch.empty(B, n_vox, NUM_VOXEL_CHANNELS, dtype=torch.float32, device=dev)
-        out[..., :3] = sums_BVW[..., :3] / count_BV1.clamp(min=1.0)
-        if width == 8:  # empty voxels: weight sum 0, colour 0 as under "mean"
+        if weighted:  # an empty voxel has weight sum 0 and colour 0, as under "mean"
             weight_BV1 = sums_BVW[..., 7:8]
+            out[..., :3] = sums_BVW[..., :3] / count_BV1.clamp(min=1.0)
             out[..., 3:6] = sums_BVW[..., 3:6] / torch.where(weight_BV1 > 0, weight_BV1, 1.0)
         else:
-            out[..., 3:6] = sums_BVW[..., 3:6] / count_BV1.clamp(min=1.0)
+            out[..., :6] = sums_BVW[..., :6] / count_BV1.clamp(min=1.0)
         out[..., 6:7] = count_BV1.clamp(max=1.0)  # counts are integers >= 0, so this is the occupancy
         index = self.index_grid_3DDD * 2.0 - 1.0 if self.cfg.features == "local" else self.index_grid_3DDD
         out[..., 7:10] = index.reshape(3, n_vox).T
