@@ -77,6 +77,7 @@ VOLUME_BASE = "volume_base"  # [B, C, D, D, D] the volume v_ns is added to (v, o
 PREDICTORS = ("var", "none")
 BRANCH_LEVELS = ("coarse", "fine")
 TOKEN_MODES = ("soft", "hard")
+COARSE_ENTRIES = ("conv", "pointwise")
 LANG_NORMS = ("none", "whiten")
 LOSS_KEYS = (A.LOSS_TRANS, A.LOSS_ROT, A.LOSS_OPEN, A.LOSS_COLLIDE, A.LOSS_RECON, A.LOSS_TOKEN)
 # Version of the model's parameter layout and config schema inside checkpoints; bump when either changes.
@@ -104,6 +105,10 @@ class FineLevelConfig:
             coarse translation Q of the coarse voxel containing it (``C + 1`` channels, gathered, so their gradient
             is a cheap scatter-add): the fine level starts from what the coarse level found instead of localizing
             the target again from raw voxels.
+        coarse_entry: how the fine encoder's first layer reads those coarse channels: ``"conv"`` (its 3x3x3
+            convolution over voxels and coarse channels together) or ``"pointwise"`` (a 1x1x1 map of the coarse
+            channels added to the 3x3x3 convolution of the voxels: the coarse values are constant over the ~3 fine
+            voxels of each coarse voxel, and the 3x3x3 kernel over 17 channels was a quarter of the step's arithmetic).
     """
 
     grid_size: int = 0
@@ -111,6 +116,7 @@ class FineLevelConfig:
     jitter: float = 0.04
     context: bool = True
     coarse_features: bool = True
+    coarse_entry: str = "conv"
 
     def __post_init__(self):
         if not isinstance(self.grid_size, int) or self.grid_size < 0 or self.grid_size == 1:
@@ -119,6 +125,8 @@ class FineLevelConfig:
             raise ValueError(f"fine.half_size must be > 0 metres, got {self.half_size!r}")
         if self.jitter < 0:
             raise ValueError(f"fine.jitter must be >= 0 metres, got {self.jitter!r}")
+        if self.coarse_entry not in COARSE_ENTRIES:
+            raise ValueError(f"fine.coarse_entry must be one of {COARSE_ENTRIES}, got {self.coarse_entry!r}")
 
 
 @dataclass
@@ -321,9 +329,13 @@ class NSactorConfig:
         # the env's low-dim state (PerAct: 4, time last); shapes of the raw input are checked by the encoding
         return ProprioEncodingConfig(dim=K.PROPRIO_DIM, time_index=K.PROPRIO_DIM - 1, time_octaves=self.time_octaves)
 
-    def unet_config(self, in_channels: int = NUM_VOXEL_CHANNELS) -> UNet3DConfig:
+    def unet_config(self, in_channels: int = NUM_VOXEL_CHANNELS, extra_channels: int = 0) -> UNet3DConfig:
+        """A level's encoder; ``extra_channels`` of ``in_channels`` are the coarse ones (the fine level), read as
+        ``fine.coarse_entry`` says."""
+        pointwise = self.fine.coarse_entry == "pointwise" and extra_channels > 0
         return UNet3DConfig(in_channels=in_channels, channels=self.unet_channels, out_channels=self.feature_channels,
-                            cond_dim=self.cond_dim)
+                            cond_dim=self.cond_dim, extra_channels=extra_channels if pointwise else 0,
+                            extra_kernel=1 if pointwise else 3)
 
     def fine_in_channels(self) -> int:
         return NUM_VOXEL_CHANNELS + (self.feature_channels + 1 if self.fine.coarse_features else 0)
@@ -447,7 +459,8 @@ class NSactorNet(nn.Module):
         self.encoder = UNet3D(cfg.unet_config())
         if cfg.fine.grid_size:
             self.fine_voxelizer = Voxelizer(cfg.voxelizer_config(1))
-            self.fine_encoder = UNet3D(cfg.unet_config(cfg.fine_in_channels()))
+            self.fine_encoder = UNet3D(cfg.unet_config(cfg.fine_in_channels(),
+                                                       cfg.fine_in_channels() - NUM_VOXEL_CHANNELS))
             if cfg.fine.context and cfg.cond_dim:
                 self.fine_context = nn.Linear(cfg.feature_channels, cfg.cond_dim)
         self.heads = QHeads(cfg.heads)

@@ -33,7 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .conv import Conv3d
+from .conv import Conv3d, PointwiseConv3d
 
 
 @dataclass
@@ -48,6 +48,11 @@ class UNet3DConfig:
         norm_groups: GroupNorm groups (GNFactor's 2D 'group' norm uses 4); must divide every width.
         negative_slope: LeakyReLU slope (InPlaceABN's default leaky_relu slope is 0.01).
         cond_dim: size of the FiLM condition vector (0: unconditioned, GNFactor's encoder).
+        extra_channels: how many of ``in_channels`` arrive as ``forward``'s ``extra`` (features from upstream that
+            train, e.g. the coarse level's at every fine voxel); only read when ``extra_kernel`` is 1.
+        extra_kernel: how the first layer reads the extra channels: 3 (the 3x3x3 convolution over all input
+            channels) or 1 (a 1x1x1 linear map of the extra channels added to the 3x3x3 convolution of the others,
+            before the norm: a 27th of its arithmetic for those channels).
     """
 
     in_channels: int = 10
@@ -57,6 +62,8 @@ class UNet3DConfig:
     norm_groups: int = 4
     negative_slope: float = 0.01
     cond_dim: int = 0
+    extra_channels: int = 0
+    extra_kernel: int = 3
 
     def __post_init__(self):
         if not isinstance(self.cond_dim, int) or self.cond_dim < 0:
@@ -66,6 +73,11 @@ class UNet3DConfig:
             raise ValueError(f"channels must be 4 positive ints (one per level), got {self.channels!r}")
         if self.in_channels < 1 or self.out_channels < 1:
             raise ValueError(f"in_channels and out_channels must be >= 1, got {self.in_channels}, {self.out_channels}")
+        if self.extra_kernel not in (1, 3):
+            raise ValueError(f"extra_kernel must be 1 or 3, got {self.extra_kernel!r}")
+        if not isinstance(self.extra_channels, int) or not 0 <= self.extra_channels < self.in_channels:
+            raise ValueError(f"extra_channels must be an int in [0, in_channels={self.in_channels}), "
+                             f"got {self.extra_channels!r}")
         if self.norm not in ("group", "none"):
             raise ValueError(f"norm must be 'group' or 'none', got {self.norm!r}")
         if self.norm == "group" and any(c % self.norm_groups for c in self.channels):
@@ -89,16 +101,21 @@ class _NormAct(nn.Module):
 
 
 class _ConvNormAct(nn.Module):
-    def __init__(self, cfg: UNet3DConfig, c_in: int, c_out: int, stride: int = 1):
+    def __init__(self, cfg: UNet3DConfig, c_in: int, c_out: int, stride: int = 1, pointwise_extra: int = 0):
         super().__init__()
         # No conv bias when a norm follows (it would be cancelled), as GNFactor's ConvBnReLU3D.
         self.conv = Conv3d(c_in, c_out, 3, stride=stride, padding=1, bias=cfg.norm == "none")
+        # pointwise_extra > 0: the extra channels enter through a 1x1x1 map instead of the 3x3x3 kernel
+        self.extra = PointwiseConv3d(pointwise_extra, c_out, bias=False) if pointwise_extra else None
         self.norm_act = _NormAct(cfg, c_out)
 
     def forward(self, x: torch.Tensor, film=None, extra: torch.Tensor | None = None) -> torch.Tensor:
-        """``extra``: more input channels after ``x``'s; the conv then runs over the split (see ``UNet3D.forward``)."""
+        """``extra``: more input channels after ``x``'s; the conv then runs over the split (see ``UNet3D.forward``),
+        or, with a pointwise entry, their 1x1x1 map is added to the conv of ``x``."""
         if extra is None:
             return self.norm_act(self.conv(x), film)
+        if self.extra is not None:
+            return self.norm_act(self.conv(x) + self.extra(extra), film)
         c, w = x.shape[1], self.conv.weight
         y = self.conv._conv_forward(x, w[:, :c], self.conv.bias) + self.conv._conv_forward(extra, w[:, c:], None)
         return self.norm_act(y, film)
@@ -132,7 +149,8 @@ class UNet3D(nn.Module):
         self.cfg = cfg
         c0, c1, c2, c3 = cfg.channels
         # 1. encoder: full resolution, then three stride-2 levels, each followed by a stride-1 conv
-        self.conv0 = _ConvNormAct(cfg, cfg.in_channels, c0)
+        pointwise = cfg.extra_channels if cfg.extra_kernel == 1 else 0
+        self.conv0 = _ConvNormAct(cfg, cfg.in_channels - pointwise, c0, pointwise_extra=pointwise)
         self.down = nn.ModuleList([
             _ConvNormAct(cfg, c0, c1, stride=2), _ConvNormAct(cfg, c1, c1),
             _ConvNormAct(cfg, c1, c2, stride=2), _ConvNormAct(cfg, c2, c2),
@@ -181,6 +199,10 @@ class UNet3D(nn.Module):
                                                                        tuple(extra_BEDHW.shape))
             raise ValueError(f"expected voxels [B, {self.cfg.in_channels}, D, H, W] (with the extra channels), "
                              f"got shape {got}")
+        if self.conv0.extra is not None and (extra_BEDHW is None or extra_BEDHW.shape[1] != self.cfg.extra_channels):
+            got = None if extra_BEDHW is None else tuple(extra_BEDHW.shape)
+            raise ValueError(f"this UNet3D reads {self.cfg.extra_channels} extra channels through a 1x1x1 entry "
+                             f"(extra_kernel=1); got extra {got}")
         if extra_BEDHW is not None and (extra_BEDHW.shape[0] != voxels_BCDHW.shape[0]
                                         or extra_BEDHW.shape[2:] != voxels_BCDHW.shape[2:]):
             raise ValueError(f"extra channels {tuple(extra_BEDHW.shape)} must match the voxels' batch and grid "

@@ -404,3 +404,22 @@ def test_voxel_colour_reaches_both_levels_and_older_configs_read_mean():
     assert NSactorConfig.from_dict(older).voxel_colour == "mean"
     with pytest.raises(ValueError, match="colour must be one of"):
         NSactorConfig.cpu(voxel_colour="max")
+
+
+def test_fine_coarse_entry_pointwise_reads_the_coarse_channels_through_a_1x1x1_map():
+    from nsactor.agents.nsactor import FineLevelConfig
+    from nsactor.modules.voxelizer import NUM_VOXEL_CHANNELS
+
+    cfg = NSactorConfig.cpu(fine=FineLevelConfig(grid_size=16, half_size=0.16, jitter=0.04, coarse_entry="pointwise"))
+    net = NSactorNet(cfg)
+    coarse = cfg.feature_channels + 1  # the coarse field's channels and its translation heat map
+    assert net.fine_encoder.conv0.conv.weight.shape[1] == NUM_VOXEL_CHANNELS
+    assert net.fine_encoder.conv0.extra.weight.shape[:2] == (cfg.unet_channels[0], coarse)
+    assert net.encoder.conv0.extra is None  # the coarse level has no extra channels
+    assert NSactorNet(NSactorConfig.cpu()).fine_encoder.conv0.extra is None  # the default keeps the 3x3x3 entry
+    assert NSactorConfig.from_dict(cfg.to_dict()).fine.coarse_entry == "pointwise"
+    older = cfg.to_dict()
+    del older["fine"]["coarse_entry"]  # a checkpoint's config from before the option
+    assert NSactorConfig.from_dict(older).fine.coarse_entry == "conv"
+    with pytest.raises(ValueError, match="coarse_entry must be one of"):
+        FineLevelConfig(grid_size=16, coarse_entry="linear")

@@ -75,3 +75,34 @@ def test_extra_channels_equal_the_concatenated_input_with_gradients(batch):
         net(voxels, cond, torch.randn(batch, 5, 4, 4, 4))
     with pytest.raises(ValueError, match="expected voxels"):
         net(voxels, cond, torch.randn(batch, 6, 8, 8, 8))
+
+
+@pytest.mark.parametrize("batch", [1, 3])
+def test_pointwise_extra_entry_equals_a_centre_only_kernel_and_trains(batch):
+    # extra_kernel=1: the extra channels' 1x1x1 map added to the 3x3x3 conv of the voxels is the 3x3x3 conv over the
+    # concatenated input whose kernel is zero outside its centre for those channels
+    torch.manual_seed(0)
+    cfg = dict(in_channels=10 + 5, channels=(8, 16, 16, 16), out_channels=6, cond_dim=4)
+    pw = UNet3D(UNet3DConfig(**cfg, extra_channels=5, extra_kernel=1))
+    for p in pw.parameters():
+        torch.nn.init.normal_(p, std=0.2)
+    ref = UNet3D(UNet3DConfig(**cfg))
+    state = {k: v for k, v in pw.state_dict().items() if k != "conv0.extra.weight"}
+    w = torch.zeros_like(ref.conv0.conv.weight)
+    w[:, :10] = pw.conv0.conv.weight
+    w[:, 10:, 1, 1, 1] = pw.conv0.extra.weight[:, :, 0, 0, 0]
+    state["conv0.conv.weight"] = w
+    ref.load_state_dict(state)
+    assert pw.conv0.conv.weight.shape[1] == 10 and pw.conv0.extra.weight.shape[:2] == (8, 5)
+    voxels, cond = torch.randn(batch, 10, 8, 8, 8), torch.randn(batch, 4)
+    extra = torch.randn(batch, 5, 8, 8, 8, requires_grad=True)
+    y = pw(voxels, cond, extra)
+    torch.testing.assert_close(y, ref(voxels, cond, extra), atol=1e-5, rtol=1e-5)
+    g_extra, g_pw = torch.autograd.grad(y.square().sum(), [extra, pw.conv0.extra.weight])
+    assert g_extra.abs().sum() > 0 and g_pw.abs().sum() > 0
+    with pytest.raises(ValueError, match="1x1x1 entry"):
+        pw(torch.randn(batch, 15, 8, 8, 8), cond)  # the extra channels must arrive as extra
+    with pytest.raises(ValueError, match="extra_kernel"):
+        UNet3DConfig(**cfg, extra_channels=5, extra_kernel=2)
+    with pytest.raises(ValueError, match="extra_channels"):
+        UNet3DConfig(**cfg, extra_channels=15, extra_kernel=1)
