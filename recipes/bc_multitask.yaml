@@ -48,8 +48,12 @@ model:                        # -> nsactor.agents.training.model_config
                               # seeds each, experiments section 10);
                               # +model.overrides.voxel_colour=saturation: voxel colours weighted by each point's
                               # saturation, so a small coloured part tints its voxel (tap's caps: held-out 95.0
-                              # against 80.0% over three single-task seeds, experiments section 18; off here, the
-                              # ten-task default is not measured with it)
+                              # against 80.0% over three single-task seeds, experiments section 18); off here: on
+                              # the ten tasks it gave 37.6 / 39.6 / 38.8% on evaluation seeds 1000 / 2000 / 3000
+                              # against 48.0 / 40.8 / 40.8 without (experiments section 19)
+                              # +model.overrides.fine.coarse_entry=pointwise: the fine encoder reads the coarse
+                              # level's channels through a 1x1x1 map instead of its first 3x3x3 conv (a cheaper
+                              # step, experiments section 19)
 
 train:                        # -> the training loop
   steps: 14000                # at most this many steps (the cosine schedule runs over steps or minutes, whichever
