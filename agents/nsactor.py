@@ -459,8 +459,8 @@ class NSactorNet(nn.Module):
         self.encoder = UNet3D(cfg.unet_config())
         if cfg.fine.grid_size:
             self.fine_voxelizer = Voxelizer(cfg.voxelizer_config(1))
-            self.fine_encoder = UNet3D(cfg.unet_config(cfg.fine_in_channels(),
-                                                       cfg.fine_in_channels() - NUM_VOXEL_CHANNELS))
+            fine_in = cfg.fine_in_channels()  # the voxels' channels, then the coarse ones
+            self.fine_encoder = UNet3D(cfg.unet_config(fine_in, fine_in - NUM_VOXEL_CHANNELS))
             if cfg.fine.context and cfg.cond_dim:
                 self.fine_context = nn.Linear(cfg.feature_channels, cfg.cond_dim)
         self.heads = QHeads(cfg.heads)
