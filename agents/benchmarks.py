@@ -144,15 +144,15 @@ def model_suite(cfg, seed: int = 0) -> dict:
 
     def infer(kv: bool):
         def call():
-            # the switch is the network's (an attribute set on the actor was read by nothing: both were cached)
-            actor.net.use_kv_cache = kv
+            # the switch is the refiner's (an attribute set on the actor is read by nothing)
+            actor.refiner.module.use_kv_cache = kv
             actor(one.clone())
         return call
 
     with torch.no_grad():
         ms = interleaved_ms({"kv": infer(True), "nokv": infer(False), "none": lambda: ablation(one.clone())},
                             rounds, 4)
-    actor.net.use_kv_cache = actor.cfg.kv_cache
+    actor.refiner.module.use_kv_cache = actor.cfg.kv_cache
     out["infer_ms_kv"], out["infer_ms_nokv"], out["infer_ms_predictor_none"] = ms["kv"], ms["nokv"], ms["none"]
     out["batch_size"] = int(cfg.batch_size)
     out["cpu_config"] = {"map_size": actor.cfg.map_size, "patch_nums": list(actor.cfg.vqvae.patch_nums),
@@ -166,7 +166,9 @@ def model_suite(cfg, seed: int = 0) -> dict:
     ploss = make_loss(pactor, teacher)
     out["params"]["paper"] = count_parameters(ploss)
     out["params_trainable"]["paper"] = count_parameters(ploss, trainable_only=True)
-    out["params_paper_parts"] = {name: count_parameters(m) for name, m in pactor.net.named_children()} | {
+    out["params_paper_parts"] = {
+        name: count_parameters(m) for stage in (pactor.encoder, pactor.refiner, pactor.heads)
+        for name, m in stage.module.named_children()} | {
         "feature_field": count_parameters(ploss.field)}
     if cfg.paper_forward:
         pbatch, _ = observation_batch(1, seed=seed)

@@ -12,6 +12,16 @@ POINT_COLORS = "point_colors"      # float32 [N, 3], their colours in [0, 1]
 TARGET_POSITION = "target_position"  # float32 [3], training only: the label position as teacher-forcing input
 CURRENT_ROT_BINS = "current_rot_bins"  # int64 [3], PerAct bins of the gripper's current orientation (from ee_pose)
 
+# --- encoder outputs (actor.encoder) ------------------------------------------------------
+LANG_FEATURES = "lang_features"    # float32 [L], the instruction's embedding as every layer reads it (raw or whitened)
+PROPRIO_FEATURES = "proprio_features"  # float32 [P], the proprio with the time input's sine/cosine code appended
+CONDITION = "condition"            # float32 [cond_dim], FiLM condition MLP(lang, proprio); absent when cond_dim = 0
+VOLUME = "volume"                  # float32 [C, D, D, D], the coarse feature volume v (the rendering loss reads it)
+
+# --- refiner outputs (actor.refiner; predictor="var" only) --------------------------------
+ACTION_FIELD = "action_field"      # float32 [C, D, D, D], the neural action field v + v_ns the heads read (paper)
+VOLUME_NS = "volume_ns"            # float32 [C, D, D, D], the next-scale branch's refinement v_ns
+
 # --- model outputs -----------------------------------------------------------------------
 Q_TRANS = "q_trans"                # float32 [D, D, D], translation Q over the (coarse) voxel grid
 Q_TRANS_FINE = "q_trans_fine"      # float32 [d, d, d], translation Q over the fine cube (coarse-to-fine cascade)

@@ -47,11 +47,11 @@ from . import keys as A
 from .checkpoint import CheckpointError, load_checkpoint, rng_state, save_checkpoint
 from .nsactor import (
     MODEL_SCHEMA_VERSION,
+    migrate_v3,
     NSactorActor,
     NSactorConfig,
     NSactorLoss,
     PrepareInputs,
-    coarse_voxel_centre,
     make_actor,
     make_loss,
 )
@@ -288,20 +288,14 @@ class MixedDataset:
 def bev_maps(dataset, cfg: NSactorConfig, max_maps: int = 4096, batch: int = 32) -> torch.Tensor:
     """Bird's-eye maps of the dataset's keyframe observations (the maps the tokenizer is trained on)."""
     prep = PrepareInputs(cfg)
-    fine = cfg.branch_level == "fine"
-    bounds = torch.tensor(cfg.bounds, dtype=torch.float32)
-    voxelizer = Voxelizer(cfg.voxelizer_config(1 if fine else 0))
+    voxelizer = Voxelizer(cfg.voxelizer_config(0))
     data = dataset.data
     n = min(len(data), max_maps)
     idx = torch.linspace(0, len(data) - 1, n).long()
     maps = []
     for i in range(0, n, batch):
         rows = data[idx[i:i + batch]].clone()
-        boxes = None
-        if fine:  # the fine cube around each row's label, as the network places it in training (without jitter)
-            centre = coarse_voxel_centre(rows.get((K.ACTION, K.POSITION)), bounds[:3], bounds[3:], cfg.grid_size)
-            boxes = torch.cat([centre - cfg.fine.half_size, centre + cfg.fine.half_size], dim=-1)
-        maps.append(birds_eye_view(voxelizer(*prep.point_cloud(rows), boxes_B6=boxes), cfg.map_size,
+        maps.append(birds_eye_view(voxelizer(*prep.point_cloud(rows)), cfg.map_size,
                                    features=cfg.voxel_features))
     return torch.cat(maps)
 
@@ -347,10 +341,10 @@ def build_agent(cfg: NSactorConfig, semantic_labels: list[str] | None, tokenizer
     if cfg.lang_norm == "whiten":
         if not instructions:
             raise ValueError("lang_norm='whiten' needs the training instructions to fit on, got none")
-        actor.net.lang_norm.fit(enc.encode(sorted(set(instructions))).float())
+        actor.encoder.module.lang_norm.fit(enc.encode(sorted(set(instructions))).float())
     if tokenizer is not None:
-        actor.net.tokenizer.load_state_dict(tokenizer.state_dict())
-        actor.net.tokenizer.requires_grad_(False)
+        actor.refiner.module.tokenizer.load_state_dict(tokenizer.state_dict())
+        actor.refiner.module.tokenizer.requires_grad_(False)
     teacher = SemanticLabelTeacher(semantic_labels, enc) if semantic_labels else None
     return actor, make_loss(actor, teacher)
 
@@ -383,11 +377,16 @@ def policy_source(checkpoint, engine: str) -> str | bytes:
     return Path(checkpoint).read_bytes() if engine == "ray" else str(checkpoint)
 
 
-def load_training_checkpoint(path) -> dict:
-    """A training checkpoint of this code's model schema (older layouts are refused with a clear error)."""
+def load_training_checkpoint(path, loss: NSactorLoss | None = None) -> dict:
+    """A training checkpoint in this code's model schema. Schema 3 (one network behind the input preparation) is
+    migrated (:func:`~nsactor.agents.nsactor.schema.migrate_v3`): given the ``loss`` it resumes into, its
+    optimizer state is reordered to that loss's parameters, otherwise dropped. Older layouts are refused."""
     data = load_checkpoint(path)
     found = data.get("model_schema", 1)
-    if found != MODEL_SCHEMA_VERSION:
+    if found == 3:
+        trainable = None if loss is None else [n for n, p in loss.named_parameters() if p.requires_grad]
+        data = migrate_v3(data, trainable)
+    elif found != MODEL_SCHEMA_VERSION:
         raise CheckpointError(f"{path}: model schema version {found}, this code reads version {MODEL_SCHEMA_VERSION} "
                               f"(the model's layout changed; retrain with this version)")
     return data
@@ -652,13 +651,11 @@ def branch_signal(actor: NSactorActor, dataset, other_instructions: list[str], b
     of ``other_instructions`` (relative L2 change of the volumes; the fraction of rows whose translation voxel, rotation
     bins or gripper change). A branch that reads the instruction changes ``v_ns`` more than the FiLM-conditioned
     encoder changes ``v``."""
-    from .nsactor import VOLUME_BASE, VOLUME_NS
-
     if actor.cfg.predictor != "var":
         raise ValueError(f"branch_signal needs predictor='var', the actor has {actor.cfg.predictor!r}")
     was_training = actor.training
     actor.eval()
-    qnet = actor[0]  # PrepareInputs -> NSactorNet, its outputs kept (the actor drops them at inference)
+    qnet = actor.q_network  # its intermediate outputs kept (the actor drops them at inference)
     data, names = dataset.data, dataset.instructions
     ratios, token_hits, rows = [], [], 0
     change = {t: {"v_ns": [], "v": [], "trans": [], "rot": [], "open": []} for t in other_instructions}
@@ -672,14 +669,14 @@ def branch_signal(actor: NSactorActor, dataset, other_instructions: list[str], b
         b = data[i:i + batch_size]
         own = [names[j] for j in b.get(INSTRUCTION_ID).reshape(-1).tolist()]
         out = run(b, own)
-        v, v_ns = out.get(VOLUME_BASE).flatten(1), out.get(VOLUME_NS).flatten(1)  # the volume v_ns refines
+        v, v_ns = out.get(A.VOLUME).flatten(1), out.get(A.VOLUME_NS).flatten(1)  # the volume v_ns refines
         ratios.append(v_ns.norm(dim=-1) / v.norm(dim=-1).clamp_min(1e-12))
         token_hits.append((out.get(A.TOKEN_LOGITS).argmax(-1) == out.get(A.TOKEN_TARGETS)).float().mean(-1))
         rows += len(own)
         key = A.Q_TRANS_FINE if A.Q_TRANS_FINE in out.keys() else A.Q_TRANS
         for t in other_instructions:
             alt = run(b, [t] * len(own))
-            for name, vol in (("v_ns", VOLUME_NS), ("v", VOLUME_BASE)):
+            for name, vol in (("v_ns", A.VOLUME_NS), ("v", A.VOLUME)):
                 a, o = alt.get(vol).flatten(1), out.get(vol).flatten(1)
                 change[t][name].append((a - o).norm(dim=-1) / o.norm(dim=-1).clamp_min(1e-12))
             change[t]["trans"].append((alt.get(key).flatten(1).argmax(-1) != out.get(key).flatten(1).argmax(-1))

@@ -18,12 +18,12 @@ import json
 import time
 from pathlib import Path
 
-import hydra
 import torch
 from nsactor.agents.checkpoint import set_rng_state
+from nsactor.agents.cli import recipe_main
 from nsactor.agents.nsactor import count_parameters
 from nsactor.agents.nsactor import make_optimizer as make_lamb
-from nsactor.agents.reporting import bar_chart, read_csv_logger, results_markdown, training_curves
+from nsactor.agents.reporting import bar_chart, make_logger, read_csv_logger, results_markdown, training_curves
 from nsactor.agents.rerun_viz import RerunEpisodeLogger, rerun_mode, show_recordings
 from nsactor.agents.training import (
     DaggerConfig,
@@ -54,7 +54,6 @@ from nsactor.envs import eval_only_tasks, registered_tasks
 from nsactor.envs.data import EvalConfig, evaluate_policy
 from nsactor.envs.data.io import atomic_write_json
 from omegaconf import DictConfig, OmegaConf
-from torchrl.record.loggers import get_logger
 from tqdm import tqdm
 
 
@@ -97,7 +96,7 @@ def evaluate(checkpoint: Path, cfg: DictConfig, tasks: list[str], episodes: int,
 
 
 # --------------------------------------------------------------------------------------------
-@hydra.main(config_path=".", config_name="bc_multitask", version_base="1.3")
+@recipe_main("bc_multitask")
 def main(cfg: DictConfig) -> None:
     t_start = time.perf_counter()
     ctx = init_distributed(bool(cfg.train.distributed), str(cfg.train.device))
@@ -135,7 +134,7 @@ def main(cfg: DictConfig) -> None:
 
     step, metrics = 0, {"history": [], "train": {}, "dagger": {"rounds": []}}
     if cfg.resume and last.exists():
-        ckpt = load_training_checkpoint(last)
+        ckpt = load_training_checkpoint(last, loss)
         loss.load_state_dict(ckpt["loss_state"])
         optimizer.load_state_dict(ckpt["optimizer"])
         step, metrics = int(ckpt["step"]), ckpt["metrics"]
@@ -152,8 +151,7 @@ def main(cfg: DictConfig) -> None:
     model = data_parallel(loss, ctx)  # DistributedDataParallel in a torchrun run, else the loss itself
     logger = None
     if cfg.logger.backend and ctx.is_main:
-        logger = get_logger(cfg.logger.backend, logger_name=str(out / "logs"), experiment_name="train",
-                            wandb_kwargs={"project": cfg.logger.project})
+        logger = make_logger(cfg.logger.backend, out / "logs", "train", wandb_kwargs={"project": cfg.logger.project})
         if step == 0:
             logger.log_hparams(OmegaConf.to_container(cfg, resolve=True))
 

@@ -39,14 +39,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import hydra
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from nsactor.agents.nsactor import NSactorConfig, NSactorNet, PrepareInputs  # noqa: E402
+from nsactor.agents.cli import recipe_main  # noqa: E402
+from nsactor.agents.nsactor import NSactorConfig, NSactorEncoder, PrepareInputs  # noqa: E402
 from nsactor.agents.training import data_settings, dataset_dir, load_policy, load_training_checkpoint  # noqa: E402
 from nsactor.envs import keys as K  # noqa: E402
 from nsactor.envs import make_env, resolve_tasks  # noqa: E402
@@ -210,7 +210,7 @@ def condition_separation(policy, instructions: list[str]) -> dict | None:
     difference ``|a - b| / mean(|a|, |b|)`` of the sentence embeddings, of ``cond = MLP(lang, proprio)`` and of the
     coarse encoder's FiLM parameters, for the first two instructions (proprio: open gripper at time -1); with
     ``lang_norm="whiten"`` also of the whitened embedding the layers read."""
-    nets = [m for m in policy.modules() if isinstance(m, NSactorNet)]
+    nets = [m for m in policy.modules() if isinstance(m, NSactorEncoder)]
     prepare = [m for m in policy.modules() if isinstance(m, PrepareInputs) and m.language_encoder is not None]
     if len(instructions) < 2 or not nets or not prepare or getattr(nets[0], "cond", None) is None:
         return None
@@ -226,8 +226,8 @@ def condition_separation(policy, instructions: list[str]) -> dict | None:
     out = {"instructions": list(instructions[:2]), "embedding": rel(lang), "condition": rel(cond)}
     if net.cfg.lang_norm == "whiten":
         out["whitened"] = rel(read)
-    if getattr(net.encoder, "film", None) is not None:
-        out["film"] = rel(net.encoder.film(cond))
+    if getattr(net.unet, "film", None) is not None:
+        out["film"] = rel(net.unet.film(cond))
     return out
 
 
@@ -311,7 +311,7 @@ def plot(episodes: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
-@hydra.main(config_path=".", config_name="diagnose", version_base="1.3")
+@recipe_main("diagnose")
 def main(cfg: DictConfig) -> None:
     torch.set_num_threads(int(cfg.threads))
     ckpt = load_training_checkpoint(cfg.checkpoint)

@@ -27,8 +27,8 @@ def test_cpu_variant_applies_nested_overrides_and_trains():
     enc = language_encoder()
     batch, labels = observation_batch(2, nerf_views=0)
     actor, loss, step = _train_step_of(cfg, enc, SemanticLabelTeacher(labels, enc), batch)
-    before = [p.detach().clone() for p in actor.net.transformer.parameters()]
+    before = [p.detach().clone() for p in actor.refiner.module.transformer.parameters()]
     step()
     logits = actor.q_network(batch[:1].clone()).get(A.TOKEN_LOGITS)
     assert logits.shape[1] == 1 + 4 + 16  # the 8x8 map's three scales: 21 tokens
-    assert any(not torch.equal(a, b) for a, b in zip(before, actor.net.transformer.parameters(), strict=True))
+    assert any(not torch.equal(a, b) for a, b in zip(before, actor.refiner.module.transformer.parameters(), strict=True))

@@ -8,11 +8,13 @@ from nsactor.agents.nsactor import (
     GreedyAction,
     NSactorConfig,
     NSactorLoss,
-    NSactorNet,
+    CascadeHeads,
+    NSactorEncoder,
     make_actor,
     make_loss,
     make_optimizer,
     translation_index,
+    voxel_of,
 )
 from nsactor.envs import keys as K
 from nsactor.envs import make_env
@@ -74,45 +76,45 @@ def test_action_loss_alone_reaches_transformer_encoder_and_heads(demos, encoder)
     out = loss(batch)
     action = out[A.LOSS_TRANS] + out[A.LOSS_ROT] + out[A.LOSS_OPEN] + out[A.LOSS_COLLIDE]
     action.backward()
-    net = actor.net
+    enc, ref, heads = actor.encoder.module, actor.refiner.module, actor.heads.module
 
     def grad_norm(m):
         return sum(float(p.grad.abs().sum()) for p in m.parameters() if p.grad is not None)
 
     # the expander starts at zero (v_ns = 0), so the transformer gets its first gradient through it once the
     # expander's output weights are non-zero; check both facts
-    assert grad_norm(net.encoder) > 0 and grad_norm(net.heads) > 0 and grad_norm(net.expander) > 0
-    assert grad_norm(net.fine_encoder) > 0
+    assert grad_norm(enc.unet) > 0 and grad_norm(heads.q_heads) > 0 and grad_norm(ref.expander) > 0
+    assert grad_norm(heads.fine_encoder) > 0
     # likewise the FiLM layers start at zero (unconditioned encoders): the condition MLP gets gradients through them
     # once they are non-zero
-    for p in net.parameters():
+    for p in actor.parameters():
         p.grad = None
     with torch.no_grad():
-        net.expander.expand.weight.normal_(0, 0.1)
-        net.encoder.film.weight.normal_(0, 0.01)
+        ref.expander.expand.weight.normal_(0, 0.1)
+        enc.unet.film.weight.normal_(0, 0.01)
     out = loss(batch)
     (out[A.LOSS_TRANS] + out[A.LOSS_ROT] + out[A.LOSS_OPEN] + out[A.LOSS_COLLIDE]).backward()
-    assert grad_norm(net.transformer) > 0 and grad_norm(net.cond) > 0
-    assert grad_norm(net.condenser) > 0  # through the straight-through teacher input
-    assert all(p.grad is None for p in net.tokenizer.parameters())  # frozen
+    assert grad_norm(ref.transformer) > 0 and grad_norm(enc.cond) > 0
+    assert grad_norm(ref.condenser) > 0  # through the straight-through teacher input
+    assert all(p.grad is None for p in ref.tokenizer.parameters())  # frozen
 
 
 def _voxels(actor, batch):
     td = actor.prepare(batch.copy())
-    return td, actor.net.voxelizer(td[A.POINT_CLOUD], td[A.POINT_COLORS])
+    return td, actor.encoder.module.voxelizer(td[A.POINT_CLOUD], td[A.POINT_COLORS])
 
 
 def test_observation_drives_the_next_scale_branch(demos, encoder):
     batch, ds = _batch(demos, encoder, n=2)
     _, actor, _ = _agent(encoder, ds)
-    net = actor.net
+    unet, ref = actor.encoder.module.unet, actor.refiner.module
     with torch.no_grad():
-        net.expander.expand.weight.normal_(0, 0.1)
+        ref.expander.expand.weight.normal_(0, 0.1)
         td, vox = _voxels(actor, batch)
-        cond = torch.zeros(2, net.cfg.cond_dim)
-        vns_a = net.next_scale_refine(net.encoder(vox, cond), vox, td[A.LANG_EMBEDDING])[0]
+        cond = torch.zeros(2, actor.cfg.cond_dim)
+        vns_a = ref(unet(vox, cond), vox, td[A.LANG_EMBEDDING])[1]
         vox_b = vox.flip(2)  # a different observation (mirrored scene)
-        vns_b = net.next_scale_refine(net.encoder(vox_b, cond), vox_b, td[A.LANG_EMBEDDING])[0]
+        vns_b = ref(unet(vox_b, cond), vox_b, td[A.LANG_EMBEDDING])[1]
     assert (vns_a - vns_b).abs().max() > 1e-4
 
 
@@ -120,22 +122,19 @@ def test_kv_cached_inference_equals_teacher_forced(demos, encoder):
     batch, ds = _batch(demos, encoder, n=2)
     _, actor, _ = _agent(encoder, ds)
     actor.eval()
-    net = actor.net
+    ref = actor.refiner.module
     with torch.no_grad():
-        net.expander.expand.weight.normal_(0, 0.1)
-        td = actor.prepare(batch.copy())
-        args = (td[A.POINT_CLOUD], td[A.POINT_COLORS], td[A.LANG_EMBEDDING], td[K.PROPRIO])
-        kw = dict(current_rot_bins=td[A.CURRENT_ROT_BINS])
-        net.use_kv_cache = False
-        a = net(*args, **kw)
-        net.use_kv_cache = True
-        b = net(*args, **kw)
-    for x, y in zip(a, b, strict=True):
-        if x.is_floating_point():
-            assert (x - y).abs().max() <= 1e-4
+        ref.expander.expand.weight.normal_(0, 0.1)
+        ref.use_kv_cache = False
+        a = actor.q_network(batch.copy())
+        ref.use_kv_cache = True
+        b = actor.q_network(batch.copy())
+    keys = [A.TOKEN_LOGITS, A.ACTION_FIELD, A.Q_TRANS, A.Q_TRANS_FINE, A.Q_ROT, A.Q_OPEN, A.Q_COLLIDE]
+    for key in keys:
+        assert (a[key] - b[key]).abs().max() <= 1e-4, key
     # the cpu preset infers in one masked pass (faster at 85 tokens), the paper preset with the cache; both overridable
-    assert _agent(encoder, ds)[1].net.use_kv_cache is False and NSactorConfig.paper().kv_cache
-    assert make_actor(NSactorConfig.cpu(), encoder, cached_inference=True).net.use_kv_cache is True
+    assert _agent(encoder, ds)[1].refiner.module.use_kv_cache is False and NSactorConfig.paper().kv_cache
+    assert make_actor(NSactorConfig.cpu(), encoder, cached_inference=True).refiner.module.use_kv_cache is True
 
 
 def test_greedy_action_round_trips_the_labels(demos, encoder):
@@ -146,7 +145,7 @@ def test_greedy_action_round_trips_the_labels(demos, encoder):
     pos = batch[K.ACTION, K.POSITION]
     coarse = translation_index(pos, cfg.bounds, D)
     box = torch.cat([pos - h + 0.003, pos + h + 0.003], -1)  # the label sits off-centre in its cube
-    fine = NSactorNet.voxel_of(pos, box, d)
+    fine = voxel_of(pos, box, d)
     q = TensorDict({
         A.Q_TRANS: torch.nn.functional.one_hot(coarse, D**3).float().reshape(-1, D, D, D),
         A.Q_TRANS_FINE: torch.nn.functional.one_hot(fine, d**3).float().reshape(-1, d, d, d),
@@ -267,7 +266,7 @@ def test_branch_signal_measures_the_refinement_tokens_and_instruction_changes(de
     ds = load_demos(demos, keyframes_only=True)
     _, actor, loss = _agent(encoder, ds)
     with torch.no_grad():
-        actor.net.expander.expand.weight.normal_(0, 0.1)  # v_ns starts at zero; give it a size
+        actor.refiner.module.expander.expand.weight.normal_(0, 0.1)  # v_ns starts at zero; give it a size
         out = loss(ds.sample(4))
     assert 0 <= float(out["acc_token"]) <= 1 and float(out["vns_ratio"]) > 0  # the training diagnostics
     res = branch_signal(actor, ds, ["put the phone on the base", "slide the block to blue target"])
@@ -279,52 +278,30 @@ def test_branch_signal_measures_the_refinement_tokens_and_instruction_changes(de
         branch_signal(_agent(encoder, ds, predictor="none")[1], ds, ["x"])
 
 
-def test_branch_level_fine_refines_the_fine_cube(demos, encoder):
-    from nsactor.agents.nsactor import VOLUME, VOLUME_BASE, VOLUME_NS, FineLevelConfig
-    from nsactor.agents.training import bev_maps
-
-    batch, ds = _batch(demos, encoder)
-    cfg, actor, loss = _agent(encoder, ds, branch_level="fine")
-    net = actor.net
-    with torch.no_grad():
-        net.expander.expand.weight.normal_(0, 0.1)
-    seen = {}
-    net.fine_encoder.register_forward_hook(lambda m, i, o: seen.__setitem__("fine", o))
-    td = batch.copy()
-    td.set(A.TARGET_POSITION, batch[K.ACTION, K.POSITION].float())
-    out = actor.q_network(td)
-    # the branch refines the fine encoder's output, not the coarse volume, and the fine head reads the sum
-    assert torch.equal(out[VOLUME_BASE], seen["fine"]) and not torch.equal(out[VOLUME_BASE], out[VOLUME])
-    refined = out[VOLUME_BASE] + out[VOLUME_NS]
-    assert torch.allclose(out[A.Q_TRANS_FINE], net.heads.translation(1, refined), atol=1e-5)
-    losses = loss(batch)
-    (losses[A.LOSS_TRANS] + losses[A.LOSS_TOKEN]).backward()
-    assert net.transformer.head.weight.grad.abs().sum() > 0 and float(losses["vns_ratio"]) > 0
-    # the tokenizer's maps are bird's-eye views of the fine cubes
-    maps = bev_maps(ds, cfg, max_maps=4)
-    assert maps.shape == (4, 3, cfg.map_size, cfg.map_size) and not torch.equal(maps, bev_maps(ds, NSactorConfig.cpu(),
-                                                                                               max_maps=4))
-    with pytest.raises(ValueError, match="branch_level"):
-        NSactorConfig.cpu(branch_level="middle")
-    with pytest.raises(ValueError, match="fine.grid_size"):
-        NSactorConfig.cpu(branch_level="fine", fine=FineLevelConfig(grid_size=0))
+def test_configs_naming_the_removed_fine_branch_level_are_refused():
+    """The next-scale branch refines the coarse volume only: a checkpoint config with ``branch_level="coarse"`` (what
+    every schema-3 run used) reads as today's, any other level is refused by name."""
+    d = NSactorConfig.cpu().to_dict()
+    assert NSactorConfig.from_dict(d | {"branch_level": "coarse"}) == NSactorConfig.cpu()
+    with pytest.raises(ValueError, match="branch_level='fine'"):
+        NSactorConfig.from_dict(d | {"branch_level": "fine"})
 
 
 def test_hard_tokens_decode_the_argmax_codes_with_a_straight_through_gradient(demos, encoder):
     batch, ds = _batch(demos, encoder, n=2)
     _, actor, loss = _agent(encoder, ds, token_mode="hard")
-    net = actor.net
+    ref = actor.refiner.module
     with torch.no_grad():
-        net.expander.expand.weight.normal_(0, 0.1)
+        ref.expander.expand.weight.normal_(0, 0.1)
     td, vox = _voxels(actor, batch)
-    v = net.encoder(vox, torch.zeros(2, net.cfg.cond_dim))
-    v_ns, logits, _ = net.next_scale_refine(v, vox, td[A.LANG_EMBEDDING])
-    q = net.tokenizer.quantize
+    v = actor.encoder.module.unet(vox, torch.zeros(2, actor.cfg.cond_dim))
+    _, v_ns, logits, _ = ref(v, vox, td[A.LANG_EMBEDDING])
+    q = ref.tokenizer.quantize
     indices = [i.reshape(2, pn, pn) for i, pn in zip(q.split_scales(logits.argmax(-1)), q.patch_nums, strict=True)]
-    expected = net.expander(net.tokenizer.fhat_to_images(q.indices_to_fhat(indices), clamp=False))
+    expected = ref.expander(ref.tokenizer.fhat_to_images(q.indices_to_fhat(indices), clamp=False))
     assert torch.allclose(v_ns, expected, atol=1e-5)  # exactly the argmax codes, decoded
     v_ns.square().sum().backward()
-    assert net.transformer.head.weight.grad.abs().sum() > 0  # the straight-through path reaches the transformer
+    assert ref.transformer.head.weight.grad.abs().sum() > 0  # the straight-through path reaches the transformer
     with pytest.raises(ValueError, match="token_mode"):
         NSactorConfig.cpu(token_mode="gumbel")
 
@@ -349,7 +326,7 @@ def test_whitened_language_separates_a_tasks_variations_and_survives_the_checkpo
         torch.manual_seed(0)
         cfg = NSactorConfig.cpu(lang_norm=norm)
         actor, _ = build_agent(cfg, ds.semantic_labels, instructions=vocab + pair)
-        net = actor.net
+        net = actor.encoder.module
         with torch.no_grad():
             lang = net.lang_norm(E) if norm == "whiten" else E
             sep[norm] = rel(net.cond(torch.cat([lang, net.proprio_enc(prop)], -1)))
@@ -364,7 +341,7 @@ def test_whitened_language_separates_a_tasks_variations_and_survives_the_checkpo
     path = tmp_path / "ck.pt"
     save_checkpoint(path, {"model_schema": MODEL_SCHEMA_VERSION, "model_config": cfg.to_dict(),
                            "loss_state": {"actor." + k: v for k, v in actor.state_dict().items()}})
-    loaded = load_policy(path).net.lang_norm
+    loaded = load_policy(path).encoder.module.lang_norm
     assert torch.equal(loaded.W_LL, net.lang_norm.W_LL) and torch.equal(loaded.mean_L, net.lang_norm.mean_L)
 
 
@@ -378,7 +355,7 @@ def test_time_octaves_feed_the_condition_and_heads_and_round_trip(demos, encoder
     out = loss(batch)
     (out[A.LOSS_TRANS] + out[A.LOSS_ROT]).backward()
     # the heads read the code (the FiLM layers start at zero, so the condition gets its gradient later)
-    assert torch.isfinite(out[A.LOSS_TRANS]) and actor.net.heads.mlp[0].weight.grad[:, -8:].abs().sum() > 0
+    assert torch.isfinite(out[A.LOSS_TRANS]) and actor.heads.module.q_heads.mlp[0].weight.grad[:, -8:].abs().sum() > 0
     # the FiLM condition of two consecutive keyframes (time 1 and 1 - 2/24) differs more with the code than without
     lang = torch.zeros(2, cfg.lang_dim)
     prop = torch.tensor([[0.0, 0.01, 0.01, 1.0], [0.0, 0.01, 0.01, 1.0 - 2 / 24]])
@@ -389,15 +366,15 @@ def test_time_octaves_feed_the_condition_and_heads_and_round_trip(demos, encoder
         return float((c[0] - c[1]).norm())
 
     _, raw, _ = _agent(encoder, ds, time_octaves=0)
-    assert gap(actor.net) > 3 * gap(raw.net)
+    assert gap(actor.encoder.module) > 3 * gap(raw.encoder.module)
     with pytest.raises(ValueError, match="time_octaves must be an int in"):
         NSactorConfig.cpu(time_octaves=-2)
 
 
 def test_voxel_colour_reaches_both_levels_and_older_configs_read_mean():
     cfg = NSactorConfig.cpu(voxel_colour="saturation")
-    net = NSactorNet(cfg)
-    assert net.voxelizer.cfg.colour == "saturation" and net.fine_voxelizer.cfg.colour == "saturation"
+    coarse, fine = NSactorEncoder(cfg).voxelizer, CascadeHeads(cfg).fine_voxelizer
+    assert coarse.cfg.colour == "saturation" and fine.cfg.colour == "saturation"
     assert NSactorConfig.from_dict(cfg.to_dict()).voxel_colour == "saturation"
     older = cfg.to_dict()
     del older["voxel_colour"]  # a checkpoint's config from before the option pooled colours by the mean
@@ -411,12 +388,12 @@ def test_fine_coarse_entry_pointwise_reads_the_coarse_channels_through_a_1x1x1_m
     from nsactor.modules.voxelizer import NUM_VOXEL_CHANNELS
 
     cfg = NSactorConfig.cpu(fine=FineLevelConfig(grid_size=16, half_size=0.16, jitter=0.04, coarse_entry="pointwise"))
-    net = NSactorNet(cfg)
+    fine_encoder = CascadeHeads(cfg).fine_encoder
     coarse = cfg.feature_channels + 1  # the coarse field's channels and its translation heat map
-    assert net.fine_encoder.conv0.conv.weight.shape[1] == NUM_VOXEL_CHANNELS
-    assert net.fine_encoder.conv0.extra.weight.shape[:2] == (cfg.unet_channels[0], coarse)
-    assert net.encoder.conv0.extra is None  # the coarse level has no extra channels
-    assert NSactorNet(NSactorConfig.cpu()).fine_encoder.conv0.extra is None  # the default keeps the 3x3x3 entry
+    assert fine_encoder.conv0.conv.weight.shape[1] == NUM_VOXEL_CHANNELS
+    assert fine_encoder.conv0.extra.weight.shape[:2] == (cfg.unet_channels[0], coarse)
+    assert NSactorEncoder(cfg).unet.conv0.extra is None  # the coarse level has no extra channels
+    assert CascadeHeads(NSactorConfig.cpu()).fine_encoder.conv0.extra is None  # the default keeps the 3x3x3 entry
     assert NSactorConfig.from_dict(cfg.to_dict()).fine.coarse_entry == "pointwise"
     older = cfg.to_dict()
     del older["fine"]["coarse_entry"]  # a checkpoint's config from before the option
