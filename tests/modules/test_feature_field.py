@@ -4,9 +4,8 @@ import numpy as np
 import pytest
 import torch
 from nsactor.envs.geometry import SCENE_BOUNDS, look_at, voxel_index_to_point
-from nsactor.modules.feature_field import (
-    FeatureField,
-    FeatureFieldConfig,
+from nsactor.modules.feature_field import FeatureField, FeatureFieldConfig
+from nsactor.modules.rendering import (
     gather_pixels,
     pixel_rays,
     ray_box_intersection,
@@ -287,3 +286,10 @@ def test_presets_and_validation():
     field = FeatureField(FeatureFieldConfig.cpu())
     with pytest.raises(ValueError, match="v must be"):
         field.render(torch.zeros(1, 5, 4, 4, 4), torch.zeros(1, 2, 3), torch.ones(1, 2, 3))
+
+
+def test_renderer_names_are_re_exported_from_feature_field():
+    from nsactor.modules import feature_field, rendering
+
+    for name in rendering.__all__:
+        assert getattr(feature_field, name) is getattr(rendering, name), name
