@@ -5,13 +5,17 @@ Each worker (a local process or a Ray actor, ``rollout.py``) holds a :class:`~ns
 rows come back once per demo and the driver only commits them. Episode ``i`` of task ``t`` uses
 ``episode_seeds(seed, t, ...)[i]``; a run into an existing folder collects only the indices that are not committed
 yet. Demos that do not end in success are discarded, as RLBench does, and the next index is tried.
+
+The DART noise on the expert's keyframes (:class:`PerturbConfig`) is in ``perturbation.py``; DAgger's expert-labelled
+rollouts of a policy (``collect_labelled_rollouts``), which run through the same :class:`CollectionRun`, are in
+``labelled_rollouts.py``.
 """
 
 from __future__ import annotations
 
 import functools
 from collections import Counter, deque
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -20,16 +24,16 @@ from tensordict import TensorDict
 from torchrl.envs.utils import step_mdp
 
 from .. import keys as K
-from ..env import keyframe_action
 from ..experts import ExpertPolicy
-from ..geometry import SCENE_BOUNDS, quat_multiply, quat_to_discrete_euler
+from ..geometry import quat_to_discrete_euler
 from ..keys import EPISODE_ID, INSTRUCTION_ID, IS_KEYFRAME, NERF_VALID, ROT_BINS
 from ..multitask import MultiTaskEnv
 from ..registry import get_task_class, task_id
 from ..seeding import episode_seeds
 from ..sim.arena import STATIC_CAMERAS
 from .io import atomic_write_json
-from .plan import PlanTolerance, advance, on_plan, perturbable, reference_states, world_state
+from .perturbation import PerturbConfig  # re-exported: the imports that name this module keep working
+from .plan import PlanTolerance, perturbable, reference_states
 from .rollout import EngineConfig, WorkerSpec, run_rollouts
 from .storage import METADATA, DatasetSpec, DemoWriter, read_metadata, writer_lock
 
@@ -82,65 +86,6 @@ def paired_scene(index: int, variations_per_scene: int, num_variations: int) -> 
     ``episode_seeds(seed, task, ..)[scene index]`` and the offset goes to ``Env.reset_scene``."""
     m = demos_per_scene(variations_per_scene, num_variations)
     return index // m, index % m
-
-
-@dataclass(frozen=True)
-class PerturbConfig:
-    """DART (Laskey et al. 2017): the expert executes noisy versions of its keyframes, and every row keeps the clean
-    keyframe of the plan as its label, so the data show the states just off the plan and the way back to it.
-
-    Only *perturbable* keyframes get noise (``plan.perturbable``: approach poses, retreats, transports of a grasped
-    object): noise on a grasp, a release or a push would change the world in a way the plan cannot recover from.
-    The position gets Gaussian noise of ``translation_m`` per axis and the orientation a rotation about a random axis
-    by a Gaussian angle of ``rotation_deg``, both clipped at two standard deviations; a noisy position outside the
-    scene bounds is drawn again. A perturbed demo is kept only if the episode still succeeds (else the next seed is
-    tried, as for any failed demo).
-    """
-
-    translation_m: float = 0.0  # standard deviation per axis, metres (0: off)
-    rotation_deg: float = 0.0  # standard deviation of the rotation angle, degrees (0: off)
-    probability: float = 1.0  # chance that an eligible (free-space) keyframe is perturbed
-
-    MAX_TRANSLATION_M = 0.1  # 2 sigma = 20 cm: beyond that the noise leaves the 1 m workspace around the task
-    MAX_ROTATION_DEG = 45.0
-
-    def __post_init__(self):
-        if not 0.0 <= self.translation_m <= self.MAX_TRANSLATION_M:
-            raise ValueError(f"perturb.translation_m={self.translation_m!r}: expected a standard deviation in "
-                             f"[0, {self.MAX_TRANSLATION_M}] m (larger noise leaves the workspace "
-                             f"{list(SCENE_BOUNDS)})")
-        if not 0.0 <= self.rotation_deg <= self.MAX_ROTATION_DEG:
-            raise ValueError(f"perturb.rotation_deg={self.rotation_deg!r}: expected a standard deviation in "
-                             f"[0, {self.MAX_ROTATION_DEG}] degrees")
-        if not 0.0 <= self.probability <= 1.0:
-            raise ValueError(f"perturb.probability={self.probability!r}: expected a value in [0, 1]")
-
-    @property
-    def active(self) -> bool:
-        return self.probability > 0 and (self.translation_m > 0 or self.rotation_deg > 0)
-
-    def apply(self, position: np.ndarray, quaternion: np.ndarray, rng: np.random.Generator):
-        """A noisy copy of one keyframe pose (position inside the scene bounds)."""
-        pos = np.asarray(position, dtype=np.float64)
-        noisy = pos
-        if self.translation_m > 0:
-            lo, hi = np.asarray(SCENE_BOUNDS[:3]), np.asarray(SCENE_BOUNDS[3:])
-            for _ in range(20):
-                cand = pos + np.clip(rng.normal(0.0, self.translation_m, 3), -2 * self.translation_m,
-                                     2 * self.translation_m)
-                if np.all(cand >= lo) and np.all(cand <= hi):
-                    noisy = cand
-                    break
-        quat = np.asarray(quaternion, dtype=np.float64)
-        if self.rotation_deg > 0:
-            axis = rng.normal(size=3)
-            axis /= np.linalg.norm(axis) + 1e-12
-            angle = np.radians(np.clip(rng.normal(0.0, self.rotation_deg), -2 * self.rotation_deg,
-                                       2 * self.rotation_deg))
-            dq = np.concatenate([[np.cos(angle / 2)], np.sin(angle / 2) * axis])
-            quat = quat_multiply(dq, quat)
-            quat = quat / np.linalg.norm(quat)
-        return noisy, quat
 
 
 def env_kwargs_of(cfg: CollectionConfig) -> dict:
@@ -249,69 +194,6 @@ def record_demo(env: MultiTaskEnv, policy, task: str, index: int, seed: int, spe
         if bool(nxt[K.DONE]) or not bool(nxt[K.EXPERT, K.EXPERT_VALID]):
             return _stored(rows, spec), bool(nxt[K.SUCCESS]), int(out[K.VARIATION]), instruction
         obs = step_mdp(out)
-
-
-def record_labelled_rollout(env: MultiTaskEnv, policy, task: str, index: int, seed: int, spec: DatasetSpec,
-                            tolerance: PlanTolerance | None = None, max_keyframes: int = 25, replan: bool = False,
-                            replan_limit: int = 0):
-    """DAgger: the policy acts on one seeded scene, the expert labels the states it reaches.
-
-    The plan is executed once clean to get its reference states (``plan.reference_states``); then the policy runs
-    from the same scene. The observation at plan progress ``i`` is stored with the plan's keyframe ``k_i`` as its
-    label; after each of the policy's keyframes the progress moves to ``i + 1`` when the world now matches
-    ``ref[i + 1]``, stays at ``i`` when it still matches ``ref[i]`` or when the policy missed the free keyframe
-    ``k_i`` (``plan.advance``: the label is ``k_i`` again). At the first state off the plan: with ``replan`` and a
-    task whose expert plans from the current state (``Task.replan`` is not None there), that state and every later
-    one are labelled with the first keyframe of the expert's plan from that state (*relabelled*; at most
-    ``replan_limit`` states per episode when it is > 0, the rollout then stops); otherwise, or when
-    the replanning expert has no move (the block tipped, say), the state is not stored and the rollout stops. It also
-    stops at success, at the episode's end or when the plan is complete. Returns ``(rows, success, variation,
-    instruction, {"observed": states seen, "on_plan": states stored with the plan's label, "replanned": states stored
-    with a replanned label})``."""
-    tolerance = tolerance or PlanTolerance()
-    e = env.task_env(task)
-    refs = reference_states(e, seed)
-    plan = list(e.expert_plan)
-    td = _reset(env, task, seed)
-    instruction = str(td.get_non_tensor(K.INSTRUCTION))
-    rows: list[TensorDict] = []
-    observed, success, repeats, on, relabelled = 0, False, {}, 0, 0
-    i = 0 if on_plan(world_state(e), refs[0], tolerance) else None
-    while observed < max_keyframes:
-        if i is not None:
-            if i >= len(plan):
-                break
-            kf = plan[i]
-        else:
-            if replan_limit and relabelled >= replan_limit:
-                break
-            later = e.task.replan(e.sim) if replan else None
-            kf = later[0] if later else None
-        observed += 1
-        if kf is None:
-            break  # off plan and no replanned move: seen, not stored
-        label = TensorDict(keyframe_action(kf), batch_size=[])
-        rows += _rows_for_step(td.exclude(*_STRINGS), label, None, spec)
-        if i is None:
-            relabelled += 1
-        else:
-            on += 1
-        out = env.step(policy(td))
-        nxt = out["next"]
-        if bool(nxt[K.SUCCESS]):
-            success = True
-            break
-        if bool(nxt[K.DONE]):
-            break
-        if i is not None:
-            prev = i
-            i = advance(world_state(e), refs, i, repeats.get(i, 0), tolerance)
-            if i == prev:
-                repeats[i] = repeats.get(i, 0) + 1
-        td = nxt  # the next observation, instruction included (step_mdp drops non-tensor keys)
-    info = {"observed": observed, "on_plan": on, "replanned": relabelled}
-    stored = _stored(rows, spec) if rows else None
-    return stored, success, int(td[K.VARIATION]), instruction, info
 
 
 class CollectionRun:
@@ -488,23 +370,6 @@ def collect_demos(cfg: CollectionConfig) -> dict:
     ``cfg.perturb``); returns the run stats."""
     return _collect(cfg, ExpertPolicy, functools.partial(record_demo, perturb=cfg.perturb,
                                                          variations_per_scene=cfg.variations_per_scene))
-
-
-def collect_labelled_rollouts(cfg: CollectionConfig, policy_factory,
-                              tolerance: PlanTolerance | None = None, replan: bool = False,
-                              replan_limit: int = 0) -> dict:
-    """DAgger: run the policy of ``policy_factory`` (picklable) on ``cfg.demos_per_task`` scenes per task, from
-    episode index ``cfg.first_index`` on, and append the expert-labelled rows of each episode (on-plan ones; with
-    ``replan`` also the relabelled off-plan ones of tasks that can replan, at most ``replan_limit`` per episode when
-    > 0) to the dataset at ``cfg.out`` (one atomic commit per episode, ``source="dagger"``, ``round=cfg.round``; a
-    killed run resumes). Returns the run stats, with ``on_plan_fraction`` (states stored with the plan's label /
-    states seen) and ``replanned`` (rows relabelled)."""
-    cfg = replace(cfg, source="dagger", keep_all=True, perturb=PerturbConfig(), variations_per_scene=1)
-    stats = _collect(cfg, policy_factory, functools.partial(record_labelled_rollout, tolerance=tolerance,
-                                                            max_keyframes=cfg.max_keyframes, replan=replan,
-                                                            replan_limit=replan_limit))
-    stats["on_plan_fraction"] = stats["on_plan"] / max(stats["observed"], 1)
-    return stats
 
 
 @functools.cache

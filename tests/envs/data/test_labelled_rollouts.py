@@ -17,7 +17,8 @@ from fixed_policy import FixedPose
 from kill_when import kill_when
 from nsactor.envs import keys as K
 from nsactor.envs.data import CollectionConfig, PerturbConfig, collect_labelled_rollouts, load_demos, read_metadata
-from nsactor.envs.data.collection import record_demo, record_labelled_rollout
+from nsactor.envs.data.collection import record_demo
+from nsactor.envs.data.labelled_rollouts import record_labelled_rollout
 from nsactor.envs.data.plan import PlanTolerance, perturbable, reference_states
 from nsactor.envs.data.storage import DatasetSpec
 from nsactor.envs.experts import ExpertPolicy
@@ -229,7 +230,7 @@ def test_bad_settings_are_refused_with_the_value_named(tmp_path):
     with pytest.raises(ValueError, match="first_index"):
         collect_labelled_rollouts(CollectionConfig(tasks=TASKS, demos_per_task=1, out=str(tmp_path), first_index=-1),
                                   ExpertPolicy)
-    from nsactor.agents.training import DaggerConfig
+    from nsactor.agents.dagger import DaggerConfig
 
     with pytest.raises(ValueError, match="no training seeds left"):
         DaggerConfig(rounds=3, episodes_per_task=400, seeds_per_task=1000)
@@ -241,7 +242,7 @@ def test_bad_settings_are_refused_with_the_value_named(tmp_path):
 
 def test_dagger_and_diagnose_share_one_plan_tolerance():
     """DAgger's on-plan rule (``train.dagger``), the recipes' YAML and ``diagnose.py`` (``PlanTolerance()``) agree."""
-    from nsactor.agents.training import DaggerConfig
+    from nsactor.agents.dagger import DaggerConfig
     from omegaconf import OmegaConf
 
     recipes = Path(__file__).resolve().parents[3] / "recipes"
