@@ -7,20 +7,16 @@ training checkpoint payload with everything ``resume=true`` restores.
 
 from __future__ import annotations
 
-import datetime
 import functools
 import hashlib
 import json
 import math
-import os
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
 import torch
 import torch.distributed as dist
-from nsactor.envs import keys as K
 from nsactor.envs import resolve_tasks
 from nsactor.envs.data import (
     CollectionConfig,
@@ -28,32 +24,29 @@ from nsactor.envs.data import (
     PerturbConfig,
     SE3AugmentationConfig,
     collect_demos,
-    collect_labelled_rollouts,
     load_demos,
     read_metadata,
 )
-from nsactor.envs.data.plan import PlanTolerance
 from nsactor.envs.data.rlbench_import import SOURCE as RLBENCH_SOURCE
-from nsactor.envs.geometry import quat_to_euler_xyz_deg
 from nsactor.envs.keys import INSTRUCTION_ID
 from nsactor.modules.condenser import birds_eye_view
 from nsactor.modules.teachers import MiniLMLanguageEncoder, SemanticLabelTeacher
 from nsactor.modules.voxelizer import Voxelizer
 from nsactor.modules.vqvae import MultiScaleVQVAE
 from omegaconf import DictConfig, OmegaConf
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 
-from . import keys as A
 from .checkpoint import CheckpointError, load_checkpoint, rng_state, save_checkpoint
+from .distributed import DistributedContext
 from .nsactor import (
     MODEL_SCHEMA_VERSION,
-    migrate_v3,
     NSactorActor,
     NSactorConfig,
     NSactorLoss,
     PrepareInputs,
     make_actor,
     make_loss,
+    migrate_v3,
 )
 from .vqvae_pretrain import load_vqvae_checkpoint, pretrain_vqvae, save_vqvae_checkpoint
 
@@ -172,114 +165,6 @@ def make_dataset(data_cfg: DictConfig, tasks: list[str], demos_per_task: int, se
         collect_demos(collection_config(data_cfg, tasks, demos_per_task, seed, root, settings, progress, ray_address))
     return root
 
-
-# --------------------------------------------------------------------------------------------
-# expert-labelled policy rollouts (DAgger)
-# --------------------------------------------------------------------------------------------
-DAGGER_FIRST_INDEX = 10_000  # DAgger scenes: episode indices from here on (demos use the first few hundred)
-
-
-@dataclass(frozen=True)
-class DaggerConfig:
-    """``train.dagger``: between phases of training, the current policy runs on fresh training scenes and the
-    expert labels every state still on its plan (``nsactor.envs.data.collect_labelled_rollouts``)."""
-
-    rounds: int = 0  # 0: off
-    episodes_per_task: int = 0  # policy rollouts per task and round (0: off)
-    start: float = 0.5  # the first round runs after this fraction of training; the others evenly after it
-    ratio: float = 0.5  # fraction of every batch drawn from the DAgger rows (once there are some)
-    seeds_per_task: int = 1000  # training scenes reserved for DAgger per task (indices from DAGGER_FIRST_INDEX)
-    tcp_m: float = PlanTolerance.tcp_m  # plan tolerances (their defaults are PlanTolerance's)
-    tcp_deg: float = PlanTolerance.tcp_deg
-    # off-plan states of tasks whose expert replans from the current state (Task.replan: slide) are relabelled with
-    # the replanned expert's next keyframe; false: dropped, as for every other task (the default: relabelling did
-    # not help at the probe's budget, docs/experiments.md P13-P16)
-    replan: bool = False
-    replan_limit: int = 0  # at most this many relabelled states per episode, the first ones off the plan (0: no limit)
-
-    def __post_init__(self):
-        if self.rounds < 0 or self.episodes_per_task < 0:
-            raise ValueError(f"train.dagger.rounds and episodes_per_task must be >= 0, got {self.rounds}, "
-                             f"{self.episodes_per_task}")
-        if self.enabled and self.rounds * self.episodes_per_task > self.seeds_per_task:
-            raise ValueError(f"train.dagger: {self.rounds} rounds x {self.episodes_per_task} episodes per task need "
-                             f"{self.rounds * self.episodes_per_task} training scenes per task, but only "
-                             f"seeds_per_task={self.seeds_per_task} are reserved; no training seeds left for the "
-                             f"later rounds (lower rounds or episodes_per_task, or raise seeds_per_task)")
-        if not isinstance(self.replan_limit, int) or self.replan_limit < 0:
-            raise ValueError(f"train.dagger.replan_limit={self.replan_limit!r}: expected an int >= 0 (0: no limit)")
-        if not 0.0 <= self.start < 1.0:
-            raise ValueError(f"train.dagger.start={self.start!r}: expected a fraction of training in [0, 1)")
-        if not 0.0 < self.ratio < 1.0:
-            raise ValueError(f"train.dagger.ratio={self.ratio!r}: expected a batch fraction in (0, 1)")
-
-    @property
-    def enabled(self) -> bool:
-        return self.rounds > 0 and self.episodes_per_task > 0
-
-    @classmethod
-    def of(cls, train_cfg: DictConfig) -> DaggerConfig:
-        d = train_cfg.get("dagger") or {}
-        d = OmegaConf.to_container(d, resolve=True) if isinstance(d, DictConfig) else dict(d)
-        return cls(**d)
-
-    def round_starts(self, total: float) -> list[float]:
-        """When (in steps or seconds of ``total``) each round runs: at ``start``, then evenly up to the end."""
-        if not self.enabled:
-            return []
-        return [total * (self.start + (1.0 - self.start) * r / self.rounds) for r in range(self.rounds)]
-
-
-def run_dagger_round(dagger: DaggerConfig, round_index: int, checkpoint: Path, data_cfg: DictConfig,
-                     tasks: list[str], seed: int, out: Path, settings: dict, progress: bool = True,
-                     ray_address: str | None = None) -> dict:
-    """One DAgger round: the policy of ``checkpoint`` on ``episodes_per_task`` fresh training scenes per task, the
-    on-plan rows appended to the dataset at ``out`` (resumable, atomic per episode)."""
-    cfg = collection_config(data_cfg, tasks, dagger.episodes_per_task, seed, out, settings, progress, ray_address)
-    cfg = replace(cfg, first_index=DAGGER_FIRST_INDEX + round_index * dagger.episodes_per_task, round=round_index,
-                  augment_every=0)
-    engine = str(data_cfg.get("engine", "local"))
-    factory = functools.partial(load_policy, policy_source(checkpoint, engine))
-    stats = collect_labelled_rollouts(cfg, factory, PlanTolerance(tcp_m=dagger.tcp_m, tcp_deg=dagger.tcp_deg),
-                                      replan=dagger.replan, replan_limit=dagger.replan_limit)
-    # the round as the dataset holds it (a resumed round: the episodes of every attempt)
-    meta = read_metadata(out)
-    counts = meta.collection.get("rounds", {}).get(str(round_index), {})
-    return {"round": round_index, "rows": sum(e.rows for e in meta.episodes if e.round == round_index),
-            "episodes": int(counts.get("episodes", 0)), "policy_success": int(counts.get("successes", 0)),
-            "on_plan_fraction": round(counts.get("on_plan", 0) / max(counts.get("observed", 0), 1), 4),
-            "replanned_rows": int(counts.get("replanned", 0)),
-            "seconds": round(stats.get("seconds", 0.0), 1)}
-
-
-class MixedDataset:
-    """Batches of two datasets in a fixed proportion: ``1 - ratio`` of every batch from ``primary`` (the demos),
-    ``ratio`` from ``secondary`` (the DAgger rows). Same interface as ``DemoDataset`` for the training loop."""
-
-    def __init__(self, primary, secondary, ratio: float):
-        self.primary, self.secondary, self.ratio = primary, secondary, float(ratio)
-        self.semantic_labels = primary.semantic_labels
-
-    def __len__(self) -> int:
-        return len(self.primary) + len(self.secondary)
-
-    def split(self, batch_size: int, world_size: int = 1) -> tuple[int, int]:
-        k = int(round(batch_size * self.ratio / world_size)) * world_size
-        k = min(max(k, world_size), batch_size - world_size)
-        return batch_size - k, k
-
-    def sample_shard(self, rank: int, world_size: int, batch_size: int) -> TensorDictBase:
-        a, b = self.split(batch_size, world_size)
-        first = self.primary.sample_shard(rank, world_size, a)
-        second = self.secondary.sample_shard(rank, world_size, b)
-        k1, k2 = set(first.keys(True, True)), set(second.keys(True, True))
-        batch = torch.cat([first.exclude(*(k1 - k2)), second.exclude(*(k2 - k1))])
-        # the instruction texts (a non-tensor stack) in batch order, as the loss and the actor read them
-        batch.set(K.INSTRUCTION, first.get(K.INSTRUCTION).tolist() + second.get(K.INSTRUCTION).tolist())
-        return batch
-
-    def sample(self, batch_size: int | None = None) -> TensorDictBase:
-        return self.sample_shard(0, 1, int(batch_size or self.primary.buffer._batch_size))
 
 # --------------------------------------------------------------------------------------------
 # tokenizer
@@ -423,58 +308,8 @@ def dataset_for_training(root: Path, train_cfg: DictConfig, seed: int, demos_per
 
 
 # --------------------------------------------------------------------------------------------
-# data-parallel training (torchrun + DistributedDataParallel)
+# the training loop's clock
 # --------------------------------------------------------------------------------------------
-TORCHRUN_VARS = ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT")
-# Rank 0 alone evaluates (minutes to hours on CPU) while the other ranks wait in the next collective; the default
-# 30 min timeout of a process group would kill a long evaluation.
-DIST_TIMEOUT = datetime.timedelta(hours=6)
-
-
-@dataclass
-class DistributedContext:
-    """Where this process sits in a data-parallel run (``world_size == 1``: an ordinary one-process run)."""
-
-    rank: int = 0
-    world_size: int = 1
-    local_rank: int = 0
-    device: torch.device = field(default_factory=lambda: torch.device("cpu"))
-
-    @property
-    def enabled(self) -> bool:
-        return dist.is_available() and dist.is_initialized()
-
-    @property
-    def is_main(self) -> bool:
-        return self.rank == 0
-
-    def barrier(self) -> None:
-        if self.enabled:
-            dist.barrier()
-
-    def mean(self, losses: TensorDictBase) -> TensorDictBase:
-        """The average over ranks of per-rank scalars (each rank's mean over its equal share = the global mean)."""
-        if not self.enabled:
-            return losses
-        keys = list(losses.keys())
-        flat = torch.stack([losses.get(k).detach().float().reshape(()) for k in keys]).to(self.device)
-        dist.all_reduce(flat)
-        flat /= self.world_size
-        return TensorDict({k: v.cpu() for k, v in zip(keys, flat.unbind(0), strict=True)}, batch_size=[])
-
-    def any(self, flag: bool) -> bool:
-        """True on every rank when ``flag`` is true on any rank (e.g. a wall-clock budget that rank 0 sees run out)."""
-        if not self.enabled:
-            return bool(flag)
-        t = torch.tensor([float(flag)], device=self.device)
-        dist.all_reduce(t, op=dist.ReduceOp.MAX)
-        return bool(t.item())
-
-    def close(self) -> None:
-        if self.enabled:
-            dist.destroy_process_group()
-
-
 class TrainingClock:
     """Seconds spent in the training loop itself: ``pause()`` / ``resume()`` around work that should not count (DAgger
     rounds, intermediate evaluations); ``start`` is what an earlier, resumed run had spent."""
@@ -501,59 +336,6 @@ class TrainingClock:
     def paused(self) -> float:
         """Seconds spent paused so far (finished pauses)."""
         return self._paused
-
-
-def init_distributed(enabled: bool, device: str = "cpu") -> DistributedContext:
-    """Join the torchrun process group (gloo on CPU, nccl on CUDA) when ``enabled``; refuses to run without one."""
-    dev = torch.device(device)
-    if not enabled:
-        return DistributedContext(device=dev)
-    missing = [v for v in TORCHRUN_VARS if v not in os.environ]
-    if missing:
-        raise RuntimeError(f"train.distributed=true needs the environment torchrun sets up (missing {missing}); "
-                           f"launch with: torchrun --nproc_per_node=2 recipes/bc_multitask.py train.distributed=true "
-                           f"[overrides]  (several machines: add --nnodes=N --node_rank=I "
-                           f"--rdzv_endpoint=HOST:PORT)")
-    local_rank = int(os.environ["LOCAL_RANK"])
-    if dev.type == "cuda":
-        dev = torch.device("cuda", local_rank)
-        torch.cuda.set_device(dev)
-    dist.init_process_group("nccl" if dev.type == "cuda" else "gloo", timeout=DIST_TIMEOUT)
-    return DistributedContext(dist.get_rank(), dist.get_world_size(), local_rank, dev)
-
-
-class _PlainOutputs(torch.nn.Module):
-    """The loss with a plain ``dict`` of tensors as output: DDP looks for the output tensors to find the parameters
-    a step did not use, and does not look inside a TensorDict."""
-
-    def __init__(self, loss: NSactorLoss):
-        super().__init__()
-        self.loss = loss
-
-    def forward(self, batch):
-        return dict(self.loss(batch).items())
-
-
-class DataParallelLoss(torch.nn.Module):
-    """``DistributedDataParallel`` around an ``NSactorLoss``: the same TensorDict in, named losses out; gradients are
-    averaged over the ranks during ``backward``."""
-
-    def __init__(self, loss: NSactorLoss, ctx: DistributedContext):
-        super().__init__()
-        from torch.nn.parallel import DistributedDataParallel
-
-        ids = [ctx.device.index] if ctx.device.type == "cuda" else None
-        # the rendering branch (lambda_recon = 0 in the cpu preset) takes no part in the graph
-        self.ddp = DistributedDataParallel(_PlainOutputs(loss), device_ids=ids, find_unused_parameters=True)
-
-    def forward(self, batch) -> TensorDictBase:
-        return TensorDict(self.ddp(batch), batch_size=[])
-
-
-def data_parallel(loss: NSactorLoss, ctx: DistributedContext):
-    """``loss`` wrapped for data-parallel training in a distributed run (parameters broadcast from rank 0 when
-    wrapped), else ``loss`` itself."""
-    return DataParallelLoss(loss, ctx) if ctx.enabled else loss
 
 
 # --------------------------------------------------------------------------------------------
@@ -622,109 +404,3 @@ def train_step(loss: NSactorLoss, optimizer, batch, lr: float,
     total.backward()
     optimizer.step()
     return total.detach(), losses.detach()
-
-
-def heldout_accuracy(actor: NSactorActor, root: Path, tasks: list[str], demos_per_task: int,
-                     heldout_demos: int) -> dict:
-    """:func:`action_accuracy` on the keyframes of the episodes after the training split (per-task indices
-    ``demos_per_task .. demos_per_task + heldout_demos - 1``): what an imported dataset reports where the closed loop
-    cannot run."""
-    if heldout_demos <= 0:
-        return {"rows": 0, "note": "eval.heldout_demos is 0"}
-    try:
-        rows = load_demos(root, tasks=tasks, keyframes_only=True, verify=False,
-                          episodes=range(demos_per_task, demos_per_task + heldout_demos))
-    except DatasetError:
-        return {"rows": 0, "note": f"no held-out episodes: {root} holds only the {demos_per_task} training "
-                                   f"episodes per task"}
-    return action_accuracy(actor, rows)
-
-
-# --------------------------------------------------------------------------------------------
-# where the next-scale branch's signal goes (issue 17)
-# --------------------------------------------------------------------------------------------
-@torch.no_grad()
-def branch_signal(actor: NSactorActor, dataset, other_instructions: list[str], batch_size: int = 16) -> dict:
-    """On every row of ``dataset`` (unaugmented, greedy, no teacher forcing): the size of the branch's refinement
-    against the encoder's volume (``|v_ns| / |v|``), the transformer's token accuracy on the observation's own token
-    pyramid, and how much ``v_ns``, ``v`` and the chosen action change when the row's instruction is replaced by each
-    of ``other_instructions`` (relative L2 change of the volumes; the fraction of rows whose translation voxel, rotation
-    bins or gripper change). A branch that reads the instruction changes ``v_ns`` more than the FiLM-conditioned
-    encoder changes ``v``."""
-    if actor.cfg.predictor != "var":
-        raise ValueError(f"branch_signal needs predictor='var', the actor has {actor.cfg.predictor!r}")
-    was_training = actor.training
-    actor.eval()
-    qnet = actor.q_network  # its intermediate outputs kept (the actor drops them at inference)
-    data, names = dataset.data, dataset.instructions
-    ratios, token_hits, rows = [], [], 0
-    change = {t: {"v_ns": [], "v": [], "trans": [], "rot": [], "open": []} for t in other_instructions}
-
-    def run(b, texts):
-        b = b.exclude(K.ACTION, A.LANG_EMBEDDING).clone()
-        b.set(K.INSTRUCTION, texts)
-        return qnet(b)
-
-    for i in range(0, len(data), batch_size):
-        b = data[i:i + batch_size]
-        own = [names[j] for j in b.get(INSTRUCTION_ID).reshape(-1).tolist()]
-        out = run(b, own)
-        v, v_ns = out.get(A.VOLUME).flatten(1), out.get(A.VOLUME_NS).flatten(1)  # the volume v_ns refines
-        ratios.append(v_ns.norm(dim=-1) / v.norm(dim=-1).clamp_min(1e-12))
-        token_hits.append((out.get(A.TOKEN_LOGITS).argmax(-1) == out.get(A.TOKEN_TARGETS)).float().mean(-1))
-        rows += len(own)
-        key = A.Q_TRANS_FINE if A.Q_TRANS_FINE in out.keys() else A.Q_TRANS
-        for t in other_instructions:
-            alt = run(b, [t] * len(own))
-            for name, vol in (("v_ns", A.VOLUME_NS), ("v", A.VOLUME)):
-                a, o = alt.get(vol).flatten(1), out.get(vol).flatten(1)
-                change[t][name].append((a - o).norm(dim=-1) / o.norm(dim=-1).clamp_min(1e-12))
-            change[t]["trans"].append((alt.get(key).flatten(1).argmax(-1) != out.get(key).flatten(1).argmax(-1))
-                                      .float())
-            change[t]["rot"].append((alt.get(A.Q_ROT).argmax(-1) != out.get(A.Q_ROT).argmax(-1)).any(-1).float())
-            change[t]["open"].append((alt.get(A.Q_OPEN).argmax(-1) != out.get(A.Q_OPEN).argmax(-1)).float())
-    actor.train(was_training)
-    return {"rows": rows, "vns_ratio": round(float(torch.cat(ratios).mean()), 4),
-            "token_accuracy": round(float(torch.cat(token_hits).mean()), 4),
-            "instruction_change": {t: {k: round(float(torch.cat(v).mean()), 4) for k, v in c.items()}
-                                   for t, c in change.items()}}
-
-
-# --------------------------------------------------------------------------------------------
-# accuracy of the greedy policy on demo rows (no teacher forcing)
-# --------------------------------------------------------------------------------------------
-@torch.no_grad()
-def action_accuracy(actor: NSactorActor, dataset, batch_size: int = 32) -> dict:
-    """Per-head accuracy of the actor's greedy actions on every row of ``dataset`` (unaugmented), overall and per
-    task: translation within 1 cm and 2 cm of the label position, rotation within 5 and 10 degrees on every Euler
-    axis (the label's continuous angles against the predicted bin centres, wrapped), gripper and collision."""
-    was_training = actor.training
-    actor.eval()
-    data, names = dataset.data, dataset.instructions
-    rows = []
-    for i in range(0, len(data), batch_size):
-        b = data[i:i + batch_size].clone()
-        b.set(K.INSTRUCTION, [names[j] for j in b.get(INSTRUCTION_ID).reshape(-1).tolist()])
-        labels = b.get(K.ACTION).clone()
-        out = actor(b.exclude(K.ACTION))
-        err = (out[K.ACTION, K.POSITION] - labels[K.POSITION]).norm(dim=-1)
-        pred_e = quat_to_euler_xyz_deg(out[K.ACTION, K.QUATERNION].numpy())
-        true_e = quat_to_euler_xyz_deg(labels[K.QUATERNION].numpy())
-        d = np.abs((pred_e - true_e + 180.0) % 360.0 - 180.0).max(-1)
-        rows.append(torch.stack([
-            err <= 0.01, err <= 0.02, torch.from_numpy(d <= 5.0), torch.from_numpy(d <= 10.0),
-            out[K.ACTION, K.GRIPPER_OPEN].reshape(-1) == labels[K.GRIPPER_OPEN].reshape(-1),
-            out[K.ACTION, K.IGNORE_COLLISIONS].reshape(-1) == labels[K.IGNORE_COLLISIONS].reshape(-1),
-        ], -1).float())
-    actor.train(was_training)
-    hits = torch.cat(rows)
-    keys = ("trans_1cm", "trans_2cm", "rot_5deg", "rot_10deg", "gripper", "collision")
-
-    def summary(mask):
-        return {k: round(float(v), 4) for k, v in zip(keys, hits[mask].mean(0), strict=True)} | {
-            "rows": int(mask.sum())}
-
-    task_ids = data.get(K.TASK_ID).reshape(-1)
-    names_by_id = dataset.task_names
-    per_task = {names_by_id[int(t)]: summary(task_ids == t) for t in torch.unique(task_ids)}
-    return summary(torch.ones(len(hits), dtype=torch.bool)) | {"tasks": per_task}

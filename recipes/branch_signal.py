@@ -12,14 +12,15 @@ from __future__ import annotations
 
 import json
 
-import hydra
-from nsactor.agents.training import branch_signal, load_policy
+from nsactor.agents.cli import recipe_main
+from nsactor.agents.diagnostics import branch_signal
+from nsactor.agents.training import load_policy
 from nsactor.envs.data import load_demos
 from nsactor.envs.data.io import atomic_write_json
 from omegaconf import DictConfig, OmegaConf
 
 
-@hydra.main(config_path=".", config_name="branch_signal", version_base="1.3")
+@recipe_main("branch_signal")
 def main(cfg: DictConfig) -> None:
     if not cfg.checkpoint or not cfg.data.dir:
         raise SystemExit("branch_signal: checkpoint=PATH and data.dir=DIR are required")

@@ -1,12 +1,13 @@
 """The package layout: no import circle among the project's modules (function-level imports included), the
-simulator imports nothing from the data path, ``modules/`` imports nothing from ``envs/``, and ``envs/`` keeps at
-most a dozen modules at its top."""
+simulator imports nothing from the data path, ``modules/`` imports nothing from ``envs/``, ``envs/`` keeps at
+most a dozen modules at its top, and no module of ``agents/``, ``modules/`` or ``envs/`` is over 600 lines."""
 
 import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = {"envs": "nsactor.envs", "modules": "nsactor.modules", "agents": "nsactor.agents"}
+MAX_LINES = 600  # a file longer than this holds more than one concern: split it by concern
 
 
 def project_modules() -> dict[str, Path]:
@@ -103,3 +104,9 @@ def test_simulator_imports_nothing_from_the_data_path_and_modules_nothing_from_e
 def test_envs_keeps_at_most_a_dozen_modules_at_its_top():
     top = sorted(p.name for p in (ROOT / "envs").glob("*.py"))
     assert len(top) <= 12, top
+
+
+def test_no_module_is_over_600_lines():
+    long = {str(p.relative_to(ROOT)): n for p in project_modules().values()
+            if (n := len(p.read_text().splitlines())) > MAX_LINES}
+    assert not long, f"over {MAX_LINES} lines: {long}"

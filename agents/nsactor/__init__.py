@@ -11,12 +11,21 @@ from nsactor.modules.conventions import NUM_ROTATION_BINS
 
 from ..keys import ACTION_FIELD, VOLUME, VOLUME_NS
 from .actor import GreedyAction, NSactorActor, make_actor, make_encoder, make_heads, make_refiner
-from .schema import MODEL_SCHEMA_VERSION, migrate_v3
 from .config import COARSE_ENTRIES, LANG_NORMS, PREDICTORS, TOKEN_MODES, FineLevelConfig, NSactorConfig
 from .inputs import PrepareInputs, depth_to_world_points
-from .loss import (LOSS_KEYS, OPTIMIZERS, NSactorLoss, count_parameters, make_loss, make_optimizer,
-                   soft_cross_entropy, trainable_parameters, translation_index)
+from .loss import (
+                   LOSS_KEYS,
+                   OPTIMIZERS,
+                   NSactorLoss,
+                   count_parameters,
+                   make_loss,
+                   make_optimizer,
+                   soft_cross_entropy,
+                   trainable_parameters,
+                   translation_index,
+)
 from .networks import CascadeHeads, NextScaleRefiner, NSactorEncoder, coarse_voxel_centre, voxel_of
+from .schema import MODEL_SCHEMA_VERSION, migrate_v3
 
 __all__ = [
     "NSactorConfig", "FineLevelConfig", "PREDICTORS", "TOKEN_MODES", "COARSE_ENTRIES", "LANG_NORMS",

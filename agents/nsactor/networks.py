@@ -202,7 +202,9 @@ class CascadeHeads(nn.Module):
 
     def fine_level(self, field: torch.Tensor, q_trans: torch.Tensor, points, colors, cond,
                    target_position: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
-        """The fine cube around the coarse choice and its encoded volume ``(fine_box [B, 6], v_fine [B, C, d, d, d])``."""
+        """The fine cube around the coarse choice and its encoded volume.
+
+        Returns ``(fine_box [B, 6], v_fine [B, C, d, d, d])``."""
         cfg = self.cfg
         B = field.shape[0]
         box = self.fine_box(q_trans.detach(), target_position)

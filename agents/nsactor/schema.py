@@ -43,8 +43,9 @@ def _v3_key(key: str, prefixes: dict[str, str]) -> str:
 def migrate_v3(data: dict, trainable: list[str] | None = None) -> dict:
     """A schema-3 training checkpoint as schema 4: the model's keys renamed, and (given ``trainable``, the names of
     the schema-4 loss's trainable parameters in registration order) the optimizer's per-parameter state reordered
-    to that order (without ``trainable`` the optimizer state is dropped). The optimizer indexes its state by the position of each parameter in ``parameters()``; schema 3
-    registered the stages as encoder, heads, refiner, schema 4 as encoder, refiner, heads."""
+    to that order (without ``trainable`` the optimizer state is dropped). The optimizer indexes its state by each
+    parameter's position in ``parameters()``; schema 3 registered the stages as encoder, heads, refiner, schema 4 as
+    encoder, refiner, heads."""
     cfg = dict(data["model_config"])
     prefixes = stage_prefixes(cfg.get("predictor", "var"))
     renamed = {}
@@ -72,7 +73,8 @@ def _reorder_optimizer(state: dict, old_order: list[str], new_order: list[str]) 
         raise ValueError(f"schema-3 optimizer state holds {n} parameters, the checkpoint's model "
                          f"{len(old_order)} trainable ones and this model {len(new_order)}")
     if len(groups) != 1:
-        raise ValueError(f"schema-3 optimizer state with {len(groups)} parameter groups cannot be migrated (1 expected)")
+        raise ValueError(f"schema-3 optimizer state with {len(groups)} parameter groups cannot be migrated "
+                         "(1 expected)")
     old_index = {name: i for i, name in enumerate(old_order)}
     out = copy.copy(state)
     out["state"] = {j: state["state"][old_index[name]] for j, name in enumerate(new_order)

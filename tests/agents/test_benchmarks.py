@@ -31,4 +31,5 @@ def test_cpu_variant_applies_nested_overrides_and_trains():
     step()
     logits = actor.q_network(batch[:1].clone()).get(A.TOKEN_LOGITS)
     assert logits.shape[1] == 1 + 4 + 16  # the 8x8 map's three scales: 21 tokens
-    assert any(not torch.equal(a, b) for a, b in zip(before, actor.refiner.module.transformer.parameters(), strict=True))
+    after = actor.refiner.module.transformer.parameters()
+    assert any(not torch.equal(a, b) for a, b in zip(before, after, strict=True))

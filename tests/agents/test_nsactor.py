@@ -5,11 +5,11 @@ import torch
 from nsactor.agents import keys as A
 from nsactor.agents.nsactor import (
     LOSS_KEYS,
+    CascadeHeads,
     GreedyAction,
     NSactorConfig,
-    NSactorLoss,
-    CascadeHeads,
     NSactorEncoder,
+    NSactorLoss,
     make_actor,
     make_loss,
     make_optimizer,
@@ -261,7 +261,7 @@ def test_cpu_preset_overfits_eight_transitions(demos, encoder, predictor):
 
 
 def test_branch_signal_measures_the_refinement_tokens_and_instruction_changes(demos, encoder):
-    from nsactor.agents.training import branch_signal
+    from nsactor.agents.diagnostics import branch_signal
 
     ds = load_demos(demos, keyframes_only=True)
     _, actor, loss = _agent(encoder, ds)

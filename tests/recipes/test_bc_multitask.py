@@ -214,13 +214,10 @@ def test_a_wall_clock_budget_stops_early_and_the_report_states_the_steps_run(tmp
 
 
 def _diagnose_recipe():
-    """``recipes/diagnose.py`` as a module (recipes are scripts, not part of the package)."""
-    import importlib.util
+    """The analysis library ``recipes/diagnose.py`` runs."""
+    from nsactor.agents import diagnostics
 
-    spec = importlib.util.spec_from_file_location("diagnose_recipe", ROOT / "recipes" / "diagnose.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return diagnostics
 
 
 def test_diagnose_uses_only_the_demos_the_run_trained_on():
@@ -246,14 +243,14 @@ def test_diagnose_counts_a_miss_at_another_variations_target():
                 "other_variation_cm": other}
 
     steps = [step(0, 26.0, 26.0, 0.8), step(1, 9.0, 9.0, 20.0), step(0, 1.0, 1.0, 0.5), step(1, 1.2, 1.2, 26.0)]
-    out = mod._confusion_summary(steps)
+    out = mod.confusion_summary(steps)
     assert out["variation_confused_fraction"] == 0.25 and out["step_confused_fraction"] == 0.0
-    assert "variation_confused_fraction" not in mod._confusion_summary(
+    assert "variation_confused_fraction" not in mod.confusion_summary(
         [{k: v for k, v in s.items() if k != "other_variation_cm"} for s in steps])  # one variation: not measured
     # a miss at another step's label that another variation shares (a tie): a step confusion, counted apart as both
     tie = {"k": 0, "trans_err_recorded_cm": 15.0, "nearest_label_k": 2, "nearest_label_cm": 3.0,
            "other_variation_cm": 3.0}
-    out = mod._confusion_summary(steps + [tie])
+    out = mod.confusion_summary(steps + [tie])
     assert out["step_confused_fraction"] == 0.2 and out["step_or_variation_fraction"] == 0.2
     assert out["variation_confused_fraction"] == 0.2  # the tie is not read as the instruction ignored
 

@@ -17,7 +17,7 @@ sys.path.insert(0, str(HERE.parents[1] / "helpers"))
 
 import nsactor.envs  # noqa: E402,F401  (torch before any GL context)
 import torch  # noqa: E402
-from golden import ACTION_KEYS, BATCH, GOLDEN_CONFIGS, IMAGE_SIZE, Q_KEYS, manifest_entries, fill, synthetic_batch  # noqa: E402
+from golden import ACTION_KEYS, BATCH, GOLDEN_CONFIGS, IMAGE_SIZE, Q_KEYS, fill, manifest_entries, synthetic_batch  # noqa: E402
 from nsactor.agents.checkpoint import save_checkpoint  # noqa: E402
 from nsactor.agents.nsactor import MODEL_SCHEMA_VERSION, NSactorConfig, make_actor, make_loss  # noqa: E402
 from nsactor.agents.training import load_policy  # noqa: E402
