@@ -9,11 +9,15 @@ variants. Means and standard deviations are over seeds (population std, as +-0.0
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import os
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
+from torchrl.record.loggers import Logger, get_logger
+from torchrl.record.loggers.csv import CSVExperiment, CSVLogger
 
 # (registered task, column label of the paper's Table I)
 TABLE_COLUMNS = (
@@ -133,27 +137,109 @@ def bar_chart(runs: list[dict], path: str | Path) -> None:
     plt.close(fig)
 
 
+SCALARS_FILE = "scalars.csv"  # one per logger experiment (``<log_dir>/<exp_name>/scalars.csv``)
+SCALARS_HEADER = ("step", "name", "value")
+
+
+def _ends_mid_line(path: str) -> bool:
+    with open(path, "rb") as fh:
+        fh.seek(-1, os.SEEK_END)
+        return fh.read(1) != b"\n"
+
+
+class ScalarsCSVExperiment(CSVExperiment):
+    """TorchRL's ``CSVExperiment`` with every scalar appended to one ``scalars.csv`` of ``step,name,value`` rows
+    (long format) instead of one ``scalars/<name>.csv`` per scalar; texts and videos as TorchRL writes them."""
+
+    def __init__(self, log_dir: str, **kwargs):
+        super().__init__(log_dir, **kwargs)
+        with contextlib.suppress(OSError):  # TorchRL makes the per-scalar folder; it stays empty here
+            os.rmdir(os.path.join(log_dir, "scalars"))
+        self.scalars_path = os.path.join(log_dir, SCALARS_FILE)
+        self.scalars_file = None
+
+    def add_scalar(self, name: str, value: float, global_step: int | None = None):
+        if global_step is None:
+            global_step = len(self.scalars[name])
+        value = float(value)
+        self.scalars[name].append((global_step, value))
+        if self.scalars_file is None:  # appended to: a resumed run continues its file
+            new = not os.path.isfile(self.scalars_path) or os.path.getsize(self.scalars_path) == 0
+            # in ``files``, which TorchRL's experiment closes when it goes
+            self.scalars_file = open(self.scalars_path, "a", newline="")
+            self.files[self.scalars_path] = self.scalars_file
+            if new:
+                csv.writer(self.scalars_file).writerow(SCALARS_HEADER)
+            elif _ends_mid_line(self.scalars_path):  # a run killed mid-write: its cut row stays on a line of its own
+                self.scalars_file.write("\n")
+        csv.writer(self.scalars_file).writerow((global_step, name, value))
+        self.scalars_file.flush()
+
+
+class ScalarsCSVLogger(CSVLogger):
+    """TorchRL's ``CSVLogger`` writing one ``scalars.csv`` per run (:class:`ScalarsCSVExperiment`)."""
+
+    def _create_experiment(self) -> ScalarsCSVExperiment:
+        return ScalarsCSVExperiment(str(os.path.join(self.log_dir, self.exp_name)), video_format=self.video_format,
+                                    video_fps=self.video_fps)
+
+
+def make_logger(backend: str | None, log_dir: str | Path, experiment_name: str, **kwargs) -> Logger | None:
+    """TorchRL's ``get_logger``, with ``csv`` as :class:`ScalarsCSVLogger` (``None`` for an empty backend)."""
+    if backend == "csv":
+        return ScalarsCSVLogger(exp_name=experiment_name, log_dir=str(log_dir))
+    return get_logger(backend, logger_name=str(log_dir), experiment_name=experiment_name, **kwargs)
+
+
 def read_csv_logger(log_dir: str | Path) -> dict[str, list[tuple[int, float]]]:
-    """Scalars written by TorchRL's ``CSVLogger``: ``scalars/<name>.csv`` of ``step,value`` rows, keyed by name
-    (e.g. ``train/loss_trans``)."""
-    series: dict[str, list[tuple[int, float]]] = {}
+    """The scalars under ``log_dir`` by name (e.g. ``train/loss_trans``), each as ``(step, value)`` rows sorted by
+    step: from :class:`ScalarsCSVLogger`'s ``scalars.csv`` files (``step,name,value``), and from the per-scalar
+    ``scalars/<name>.csv`` files (``step,value``) that TorchRL's own ``CSVLogger`` writes. Rows that do not parse
+    (a header, a line cut by a kill) are skipped."""
+    rows: dict[str, list[tuple[int, float]]] = defaultdict(list)
+
+    def parse(step: str, value: str) -> tuple[int, float] | None:
+        try:
+            return int(float(step)), float(value)
+        except ValueError:
+            return None
+
     for f in sorted(Path(log_dir).rglob("*.csv")):
         parts = f.with_suffix("").parts
-        name = "/".join(parts[parts.index("scalars") + 1:]) if "scalars" in parts else f.stem
-        rows = []
-        with open(f) as fh:
-            for row in csv.reader(fh):
-                try:
-                    rows.append((int(float(row[0])), float(row[1])))
-                except (ValueError, IndexError):
-                    continue
-        if rows:
-            series[name] = sorted(rows)
-    return series
+        with open(f, newline="") as fh:
+            if f.name == SCALARS_FILE:
+                for row in csv.reader(fh):
+                    if len(row) == 3 and (r := parse(row[0], row[2])) is not None:
+                        rows[row[1]].append(r)
+            else:
+                name = "/".join(parts[parts.index("scalars") + 1:]) if "scalars" in parts else f.stem
+                for row in csv.reader(fh):
+                    if len(row) >= 2 and (r := parse(row[0], row[1])) is not None:
+                        rows[name].append(r)
+    return {name: sorted(r) for name, r in sorted(rows.items()) if r}
+
+
+def smooth(values, weight: float = 0.9) -> np.ndarray:
+    """The bias-corrected exponential moving average of ``values`` (TensorBoard's smoothing): point ``i`` is the
+    mean of ``values[:i + 1]`` weighted ``weight ** age``, so the curve starts at the first value, not at 0, and a
+    constant stays that constant. ``weight`` 0 gives the values back."""
+    if not 0 <= weight < 1:
+        raise ValueError(f"weight must be in [0, 1), got {weight!r}")
+    out = np.empty(len(values), dtype=np.float64)
+    mean, norm = 0.0, 0.0
+    for i, v in enumerate(np.asarray(values, dtype=np.float64)):
+        mean = weight * mean + (1.0 - weight) * v
+        norm = weight * norm + (1.0 - weight)
+        out[i] = mean / norm
+    return out
+
+
+SMOOTH_MIN_POINTS = 10  # shorter series (the few evaluations) are drawn as they are
 
 
 def training_curves(series: dict[str, list[tuple[int, float]]], path: str | Path, keys: list[str] | None = None,
-                    title: str = "training") -> None:
+                    title: str = "training", weight: float = 0.9) -> None:
+    """One panel per scalar: the logged per-batch values faint, their :func:`smooth` curve bold over them."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -165,10 +251,16 @@ def training_curves(series: dict[str, list[tuple[int, float]]], path: str | Path
     fig, axes = plt.subplots(len(keys), 1, figsize=(7, 1.9 * len(keys)), sharex=True, squeeze=False)
     for ax, k in zip(axes[:, 0], keys, strict=True):
         steps, vals = zip(*series[k], strict=True)
-        ax.plot(steps, vals, lw=1)
+        if len(vals) >= SMOOTH_MIN_POINTS:
+            raw = ax.plot(steps, vals, lw=0.6, alpha=0.3, label="per batch")[0]
+            ax.plot(steps, smooth(vals, weight), lw=1.6, color=raw.get_color(), label=f"EMA {weight:g}")
+        else:
+            ax.plot(steps, vals, lw=1, marker="o", ms=3)
         ax.set_ylabel(k.split("/")[-1], fontsize=8)
         ax.grid(alpha=0.3)
     axes[-1, 0].set_xlabel("step")
+    if axes[0, 0].get_legend_handles_labels()[0]:
+        axes[0, 0].legend(fontsize=7, loc="best")
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

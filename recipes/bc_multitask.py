@@ -21,23 +21,21 @@ from pathlib import Path
 import torch
 from nsactor.agents.checkpoint import set_rng_state
 from nsactor.agents.cli import recipe_main
+from nsactor.agents.dagger import DaggerConfig, MixedDataset, run_dagger_round
+from nsactor.agents.diagnostics import heldout_accuracy
+from nsactor.agents.distributed import data_parallel, init_distributed
 from nsactor.agents.nsactor import count_parameters
 from nsactor.agents.nsactor import make_optimizer as make_lamb
 from nsactor.agents.reporting import bar_chart, make_logger, read_csv_logger, results_markdown, training_curves
 from nsactor.agents.rerun_viz import RerunEpisodeLogger, rerun_mode, show_recordings
 from nsactor.agents.training import (
-    DaggerConfig,
-    MixedDataset,
     TrainingClock,
     budget_fraction,
     build_agent,
-    data_parallel,
     data_settings,
     dataset_for_training,
     dataset_tasks,
-    heldout_accuracy,
     imported_dataset,
-    init_distributed,
     learning_rate,
     load_policy,
     load_training_checkpoint,
@@ -45,7 +43,6 @@ from nsactor.agents.training import (
     make_tokenizer,
     model_config,
     policy_source,
-    run_dagger_round,
     save_training_checkpoint,
     train_step,
     training_instructions,

@@ -21,9 +21,9 @@ import tempfile
 import time
 from pathlib import Path
 
-import hydra
 import numpy as np
 import torch
+from nsactor.agents.cli import recipe_main
 from nsactor.envs import make_env, resolve_tasks
 from nsactor.envs.benchmarks import physics_steps_per_second, pose_accuracy, random_reachable_goals, time_call
 from nsactor.envs.data.io import atomic_write_json
@@ -108,7 +108,7 @@ def rlbench_suite(cfg: DictConfig, seed: int) -> dict:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-@hydra.main(config_path=".", config_name="benchmark", version_base="1.3")
+@recipe_main("benchmark")
 def main(cfg: DictConfig) -> None:
     report = {"machine": {"platform": platform.platform(), "torch_threads": torch.get_num_threads()},
               "time": time.strftime("%Y-%m-%d %H:%M:%S")}

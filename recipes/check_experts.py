@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import time
 
-import hydra
 import numpy as np
+from nsactor.agents.cli import recipe_main
 from nsactor.envs import make_env, resolve_tasks
 from nsactor.envs.data.io import atomic_write_json
 from nsactor.envs.seeding import episode_seeds
@@ -52,7 +52,7 @@ def check_task(task: str, episodes: int, seed: int, env_cfg: DictConfig, progres
     }
 
 
-@hydra.main(config_path=".", config_name="check_experts", version_base="1.3")
+@recipe_main("check_experts")
 def main(cfg: DictConfig) -> None:
     tasks = resolve_tasks(cfg.tasks)
     report = {"seed": int(cfg.seed), "tasks": {}}

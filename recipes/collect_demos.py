@@ -12,13 +12,13 @@ Writes ``DIR/collect_stats.json``
 
 from __future__ import annotations
 
-import hydra
+from nsactor.agents.cli import recipe_main
 from nsactor.envs import resolve_tasks
 from nsactor.envs.data import CollectionConfig, PerturbConfig, collect_demos
 from omegaconf import DictConfig
 
 
-@hydra.main(config_path=".", config_name="collect_demos", version_base="1.3")
+@recipe_main("collect_demos")
 def main(cfg: DictConfig) -> None:
     stats = collect_demos(CollectionConfig(
         tasks=resolve_tasks(cfg.tasks), demos_per_task=int(cfg.demos_per_task), out=str(cfg.out),

@@ -22,8 +22,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-import hydra
 import numpy as np
+from nsactor.agents.cli import recipe_main
 from nsactor.agents.comparison import (
     difference_markdown,
     fit_markdown,
@@ -163,7 +163,7 @@ def summary(cfg: DictConfig, runs: list[dict], episodes: dict, label: str) -> tu
     return section, text
 
 
-@hydra.main(config_path=".", config_name="compare", version_base="1.3")
+@recipe_main("compare")
 def main(cfg: DictConfig) -> None:
     if cfg.budget not in BUDGETS:
         raise ValueError(f"budget must be one of {BUDGETS}, got {cfg.budget!r}")

@@ -13,7 +13,7 @@ from __future__ import annotations
 import functools
 from pathlib import Path
 
-import hydra
+from nsactor.agents.cli import recipe_main
 from nsactor.agents.rerun_viz import RerunEpisodeLogger, rerun_mode, show_recordings
 from nsactor.agents.training import load_policy, policy_source
 from nsactor.envs import resolve_tasks
@@ -23,7 +23,7 @@ from nsactor.envs.experts import ExpertPolicy, oracle_mix_factory
 from omegaconf import DictConfig
 
 
-@hydra.main(config_path=".", config_name="evaluate", version_base="1.3")
+@recipe_main("evaluate")
 def main(cfg: DictConfig) -> None:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -10,12 +10,12 @@ Writes ``OUT/<task>/all_variations/episodes/episode<N>/`` (pickle, descriptions,
 
 from __future__ import annotations
 
-import hydra
+from nsactor.agents.cli import recipe_main
 from nsactor.envs.data.rlbench_export import ExportConfig, export_rlbench
 from omegaconf import DictConfig, OmegaConf
 
 
-@hydra.main(config_path=".", config_name="export_rlbench", version_base="1.3")
+@recipe_main("export_rlbench")
 def main(cfg: DictConfig) -> None:
     if not cfg.src or not cfg.out:
         raise SystemExit("export_rlbench: src=DIR (our dataset) and out=DIR (the RLBench folder to write) are required")

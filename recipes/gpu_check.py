@@ -19,10 +19,10 @@ import platform
 import statistics
 import time
 
-import hydra
 import psutil
 import torch
 from nsactor.agents.benchmarks import observation_batch
+from nsactor.agents.cli import recipe_main
 from nsactor.agents.nsactor import NSactorConfig, count_parameters, make_actor, make_loss, make_optimizer
 from nsactor.agents.training import language_encoder, train_step
 from nsactor.envs.data.io import atomic_write_json
@@ -90,7 +90,7 @@ def run_preset(name: str, batch_size: int, cfg: DictConfig, device: torch.device
             "bf16": bool(cfg.bf16)}
 
 
-@hydra.main(config_path=".", config_name="gpu_check", version_base="1.3")
+@recipe_main("gpu_check")
 def main(cfg: DictConfig) -> None:
     device = torch.device(cfg.device if cfg.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu"))
     unknown = [p for p in cfg.presets if p not in PRESETS]

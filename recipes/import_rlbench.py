@@ -13,12 +13,12 @@ episode stops the import with an error naming its file; ``skip_bad=true`` goes o
 
 from __future__ import annotations
 
-import hydra
+from nsactor.agents.cli import recipe_main
 from nsactor.envs.data.rlbench_import import ImportConfig, import_rlbench
 from omegaconf import DictConfig, OmegaConf
 
 
-@hydra.main(config_path=".", config_name="import_rlbench", version_base="1.3")
+@recipe_main("import_rlbench")
 def main(cfg: DictConfig) -> None:
     if not cfg.src or not cfg.out:
         raise SystemExit("import_rlbench: src=DIR (RLBench data) and out=DIR (the dataset to write) are required")

@@ -22,15 +22,14 @@ import json
 import time
 from pathlib import Path
 
-import hydra
 import torch
+from nsactor.agents.cli import recipe_main
+from nsactor.agents.dagger import DaggerConfig, MixedDataset, run_dagger_round
+from nsactor.agents.diagnostics import action_accuracy
 from nsactor.agents.nsactor import count_parameters
 from nsactor.agents.nsactor import make_optimizer as make_lamb
 from nsactor.agents.training import (
-    DaggerConfig,
-    MixedDataset,
     TrainingClock,
-    action_accuracy,
     budget_fraction,
     build_agent,
     data_settings,
@@ -40,7 +39,6 @@ from nsactor.agents.training import (
     make_dataset,
     make_tokenizer,
     model_config,
-    run_dagger_round,
     save_training_checkpoint,
     train_step,
     training_instructions,
@@ -111,7 +109,7 @@ def closed_loop(checkpoint: Path, cfg: DictConfig, tasks: list[str], seed: int, 
             "episodes_per_second": res["episodes_per_second"], "errors": len(res["failed_by_error"])}
 
 
-@hydra.main(config_path=".", config_name="probe", version_base="1.3")
+@recipe_main("probe")
 def main(cfg: DictConfig) -> None:
     t0 = time.perf_counter()
     torch.set_num_threads(int(cfg.threads))
@@ -124,7 +122,8 @@ def main(cfg: DictConfig) -> None:
         raise ValueError(f"minutes must be > 0, got {cfg.minutes}")
     max_steps = cfg.get("steps")
     if max_steps is not None and (not isinstance(max_steps, int) or isinstance(max_steps, bool) or max_steps <= 0):
-        raise ValueError(f"steps must be a positive integer or null (a wall-clock budget of minutes), got {max_steps!r}")
+        raise ValueError(f"steps must be a positive integer or null (a wall-clock budget of minutes), "
+                         f"got {max_steps!r}")
 
     model_cfg = model_config(cfg.model, cfg.data.cameras)
     settings = data_settings(cfg.data, model_cfg, cfg.train)

@@ -8,8 +8,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import hydra
 import numpy as np
+from nsactor.agents.cli import recipe_main
 from nsactor.envs import keys as K
 from nsactor.envs import make_env, resolve_tasks
 from nsactor.envs.seeding import episode_seeds
@@ -43,7 +43,7 @@ def contact_sheet(shots, size: int, cols: int = 4) -> Image.Image:
     return sheet
 
 
-@hydra.main(config_path=".", config_name="render_tasks", version_base="1.3")
+@recipe_main("render_tasks")
 def main(cfg: DictConfig) -> None:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
