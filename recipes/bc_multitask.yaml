@@ -42,28 +42,20 @@ model:                        # -> nsactor.agents.training.model_config
   predictor: var              # var (NSactor) | none (ablation)
   overrides: {}               # nested NSactorConfig fields, e.g. +model.overrides.fine.half_size=0.2;
                               # +model.overrides.lang_norm=whiten: the instruction embedding whitened over the
-                              # training vocabulary (experiments section 9: 30.8% with it, 29.0 +- 2.0 without; off);
-                              # +model.overrides.time_octaves=0: PerAct's raw time input only (the cpu preset codes it
-                              # in 4 octaves since 34cd43d: 38.6 +- 0.8% against 29.0 +- 2.0 at 10k steps, two
-                              # seeds each, experiments section 10);
-                              # +model.overrides.voxel_colour=saturation: voxel colours weighted by each point's
-                              # saturation, so a small coloured part tints its voxel (tap's caps: held-out 95.0
-                              # against 80.0% over three single-task seeds, experiments section 18); off here: on
-                              # the ten tasks it gave 37.6 / 39.6 / 38.8% on evaluation seeds 1000 / 2000 / 3000
-                              # against 48.0 / 40.8 / 40.8 without (experiments section 19)
+                              #   training vocabulary (off: inside the default's spread on ten tasks, experiments W);
+                              # +model.overrides.time_octaves=0: PerAct's raw time input only (the preset's 4-octave
+                              #   code is kept, experiments T4);
+                              # +model.overrides.voxel_colour=saturation: colours weighted by saturation, so a small
+                              #   coloured part tints its voxel (off: helps tap alone, not the ten tasks, experiments
+                              #   TPWS80-15 against SAT);
                               # +model.overrides.fine.coarse_entry=pointwise: the fine encoder reads the coarse
-                              # level's channels through a 1x1x1 map instead of its first 3x3x3 conv (a cheaper
-                              # step, experiments section 19)
+                              #   level through a 1x1x1 map, a cheaper step (experiments SPW15)
 
 train:                        # -> the training loop
-  steps: 14000                # at most this many steps (the cosine schedule runs over steps or minutes, whichever
-                              # runs out first); 10000 before 1788f46: 14k reached 42.4 / 40.8% on seeds 0 / 1
-                              # against 39.2 / 38.0%, 42.0% on a fresh clone in 61.0 min (experiments section 11)
-  minutes: 48                 # a wall-clock cap on the training loop (null: none), so the recipe stays within an hour
-                              # on a slower host: the rest of the recipe took 9.6 min (demos, tokenizer, two
-                              # intermediate evaluations, the final one), and 14,000 steps at 220 ms take 51 min;
-                              # on a host at <= 205 ms per step the 14,000 steps end first. DAgger rounds and
-                              # intermediate evaluations do not count against it
+  steps: 14000                # at most this many steps; the cosine schedule runs over steps or minutes, whichever
+                              # runs out first (14,000 beat 10,000 on two seeds, experiments S14-0 / S14-1)
+  minutes: 48                 # a wall-clock cap on the training loop (null: none) so the recipe stays within an hour
+                              # on a slower host; DAgger rounds and evaluations do not count (experiments M48)
   batch_size: 8               # the global batch: split evenly over the processes of a distributed run
   distributed: false          # true under torchrun: DistributedDataParallel (gloo on CPU, nccl on CUDA)
   device: cpu                 # cpu | cuda (cuda:LOCAL_RANK per process in a distributed run)

@@ -204,23 +204,20 @@ class NSactorConfig:
         tr = NextScaleTransformerConfig(depth=2, width=64, num_heads=2, cond_dim=384, vocab_size=256, z_channels=16,
                                         patch_nums=(1, 2, 4, 8))
         # 32 rays per item: the rendering loss cost 50 ms per step with 64, 14 ms with 32 (measured)
-        # lambda_recon 0: at this budget the rendering loss cost steps and success (37/27% vs 50/40% on three
-        # tasks in 10 min, docs/experiments.md M1, N1); the field stays built and
-        # `+model.overrides.field.lambda_recon=0.01` (GNFactor's weight) turns it back on
+        # lambda_recon 0: the rendering loss cost steps and success at this budget (experiments M1 against N1);
+        # the field stays built, `+model.overrides.field.lambda_recon=0.01` (GNFactor's weight) turns it on
         fld = FeatureFieldConfig.cpu(in_channels=16, d_feat=384, rays_per_step=32, n_coarse=16, n_importance=4,
                                      n_depth_guided=4, lambda_recon=0.0)
         base = cls(grid_size=16, feature_channels=16, unet_channels=(8, 16, 32, 64), voxel_features="local",
                    cond_dim=128, fine=FineLevelConfig(grid_size=16, half_size=0.16, jitter=0.04), map_size=16,
                    vqvae=vq, transformer=tr,
-                   # spatial_pool=4: where things lie (the targets around slide's block, the shelf) reaches the
-                   # rotation heads; the ten-task default 30.4% (one training seed) against 22.5 +- 1.3% (three)
-                   # without it (docs/experiments.md D5)
+                   # spatial_pool=4: where things lie (slide's targets, the shelf) reaches the rotation heads
+                   # (experiments D5)
                    heads=QHeadsConfig(hidden=256, trans_hidden=16, pool="local", spatial_pool=4,
                                       current_rotation=True),
                    condenser_hidden=32, condenser_reduced=2, field=fld, kv_cache=False,
-                   # time_octaves=4: the step of the task as a code (modules/proprio.py); a policy without it
-                   # predicted up to 30% of a task's own training keyframes at another step's target, and the ten-task
-                   # default rose from 29.0 +- 2.0% to 38.6 +- 0.8% (two seeds each; docs/experiments.md section 10)
+                   # time_octaves=4: the task's step as a code (modules/proprio.py), so the policy stops predicting
+                   # another step's target (experiments T4, T4 seed 1)
                    time_octaves=4)
         return replace(base, **overrides)
 
