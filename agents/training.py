@@ -29,6 +29,7 @@ from nsactor.envs.data import (
 )
 from nsactor.envs.data.rlbench_import import SOURCE as RLBENCH_SOURCE
 from nsactor.envs.keys import INSTRUCTION_ID
+from nsactor.envs.sim.arena import SCENE_VERSION
 from nsactor.modules.condenser import birds_eye_view
 from nsactor.modules.teachers import MiniLMLanguageEncoder, SemanticLabelTeacher
 from nsactor.modules.voxelizer import Voxelizer
@@ -92,6 +93,7 @@ def dataset_dir(data_cfg: DictConfig, tasks: list[str], demos_per_task: int, see
         key["perturb"] = [perturb.translation_m, perturb.rotation_deg, perturb.probability]
     if (paired := variations_per_scene(data_cfg)) > 1:  # and unpaired ones those from before variation pairing
         key["variations_per_scene"] = paired
+    key["scene"] = SCENE_VERSION  # demos of another camera rig or table are collected again, not reused
     key = json.dumps(key, sort_keys=True, default=list)
     return Path(data_cfg.root) / f"demos_{hashlib.sha1(key.encode()).hexdigest()[:10]}"
 

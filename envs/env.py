@@ -21,7 +21,7 @@ from torchrl.envs import EnvBase
 
 from . import keys as K
 from .geometry import SCENE_BOUNDS
-from .sim.arena import POLICY_CAMERAS, ROBOT_BASE_POS, ArenaConfig, build_arena, nerf_ring
+from .sim.arena import POLICY_CAMERAS, ROBOT_BASE_POS, ArenaConfig, build_arena, nerf_ring, outside_view
 from .sim.execution import ExecutionConfig, KeyframeExecutor, Outcome
 from .sim.ik import PandaIK
 from .sim.props import yaw_quat
@@ -353,7 +353,7 @@ class PandaKeyframeEnv(EnvBase):
                 for j in range(m.njnt) if int(m.jnt_type[j]) in _SCALAR_JOINTS
             }
             self.expert_plan = self.task.expert_keyframes(sim)
-            if self._feasible(self.expert_plan) and self._paired_feasible(own):
+            if not self.out_of_view() and self._feasible(self.expert_plan) and self._paired_feasible(own):
                 break
         self.instruction = self.task.instructions(self.variation)[self.instruction_index]
         self.keyframe_index = 0
@@ -362,6 +362,21 @@ class PandaKeyframeEnv(EnvBase):
         self.executor.recording = type(self.executor.recording)()
         self._augment_frames = []
         self.executor.recording.append(sim)
+
+    def out_of_view(self) -> list[str]:
+        """The task's prop geoms whose centres fall outside the front camera's image or the scene bounds (a placement
+        with any is redrawn; ``Task.out_of_view_ok`` names the parts allowed out)."""
+        sim, task = self.sim, self.task
+        m, d = sim.model, sim.data
+        geoms = [g for g in sim.task_geoms
+                 if not (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or "").startswith(task.out_of_view_ok)]
+        if not geoms:
+            return []
+        pts = d.geom_xpos[geoms]
+        out = outside_view(m, d, "front", pts, self.image_size)
+        out |= ~((pts >= SCENE_BOUNDS[:3]) & (pts <= SCENE_BOUNDS[3:])).all(-1)
+        return [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or f"geom {g}"
+                for g, o in zip(geoms, out, strict=True) if o]
 
     def _reset_robot(self) -> None:
         m, d = self.sim.model, self.sim.data

@@ -30,7 +30,7 @@ from ..keys import EPISODE_ID, INSTRUCTION_ID, IS_KEYFRAME, NERF_VALID, ROT_BINS
 from ..multitask import MultiTaskEnv
 from ..registry import get_task_class, task_id
 from ..seeding import episode_seeds
-from ..sim.arena import STATIC_CAMERAS
+from ..sim.arena import SCENE_VERSION, STATIC_CAMERAS, TABLE_HEIGHT
 from .io import atomic_write_json
 from .perturbation import PerturbConfig  # re-exported: the imports that name this module keep working
 from .plan import PlanTolerance, perturbable, reference_states
@@ -219,7 +219,13 @@ class CollectionRun:
         collection = {
             "seed": cfg.seed, "augment_every": cfg.augment_every, "max_keyframes": cfg.max_keyframes,
             "cameras": {c.name: {"eye": c.eye, "target": c.target, "fovy": c.fovy} for c in STATIC_CAMERAS},
+            "scene_version": SCENE_VERSION, "table_height": TABLE_HEIGHT,
         }
+        if (Path(cfg.out) / METADATA).exists():  # completing a dataset of another rig would mix two scenes
+            had = read_metadata(cfg.out).collection.get("scene_version", 1)
+            if had != SCENE_VERSION:
+                raise ValueError(f"{cfg.out}: its demos were rendered under scene version {had} (other cameras or "
+                                 f"table), this simulator is version {SCENE_VERSION}; collect into another out")
         if cfg.source == "expert" and (Path(cfg.out) / METADATA).exists():  # pairing is one rule for every demo
             had = int(read_metadata(cfg.out).collection.get("variations_per_scene", 1))
             if had != cfg.variations_per_scene:

@@ -36,7 +36,7 @@ from ..experts import ExpertPolicy
 from ..geometry import quat_to_matrix, wxyz_to_xyzw
 from ..keys import IS_KEYFRAME
 from ..multitask import MultiTaskEnv
-from ..sim.arena import Z_FAR, Z_NEAR
+from ..sim.arena import camera_planes
 from ..sim.rendering import MultiCameraRenderer
 from .collection import record_demo
 from .io import atomic_write_json
@@ -121,8 +121,8 @@ def export_episode(job: dict) -> dict:
         kf = plan[e.keyframe_index] if e.keyframe_index < len(plan) else None
         ws = world_state(e)
         frames.append({
-            "shots": [(s.rgb.copy(), encode_depth(s.depth, Z_NEAR, Z_FAR), s.extrinsics.astype(np.float64),
-                       s.intrinsics.astype(np.float64)) for s in shots],
+            "shots": [(s.rgb.copy(), encode_depth(s.depth, *camera_planes(c)), s.extrinsics.astype(np.float64),
+                       s.intrinsics.astype(np.float64)) for c, s in zip(cams, shots, strict=True)],
             "forces": sim.data.qfrc_actuator[sim.arm_dof_adr].astype(np.float64).copy(),
             "ignore_collisions": float(kf.ignore_collisions) if kf is not None else 0.0,
             "task_state": np.concatenate([ws.free_pos.ravel(), ws.free_quat.ravel(), ws.joints]).astype(np.float64),
@@ -189,7 +189,7 @@ def export_episode(job: dict) -> dict:
         for c, (_, _, E, Kc) in zip(cams, frames[i]["shots"], strict=True):
             E_r, K_r = opencv_to_rlbench(E, Kc)
             misc.update({f"{c}_camera_extrinsics": E_r, f"{c}_camera_intrinsics": K_r,
-                         f"{c}_camera_near": float(Z_NEAR), f"{c}_camera_far": float(Z_FAR)})
+                         f"{c}_camera_near": float(camera_planes(c)[0]), f"{c}_camera_far": float(camera_planes(c)[1])})
         if i in commanded:
             kf = plan[commanded.index(i)]
             misc[ACTION_MISC_KEY] = np.concatenate([np.asarray(kf.position, np.float64),

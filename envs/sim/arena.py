@@ -1,9 +1,9 @@
-"""The table-top arena: floor, table, lights, the four RLBench cameras and a ring of neural-field views.
+"""The table-top arena: floor, table, lights, RLBench's cameras and a ring of neural-field views.
 
-Static camera poses of RLBench live in its ``task_design.ttt`` which is not public in readable form, so the
-poses below are our own, chosen to match the description in ``rlbench-tasks.md`` §C (front: beyond the far end
-of the table looking back at the robot; shoulders: above and behind the robot on each side; wrist: on the hand,
-60 deg FOV) and so that the front view covers the whole PerAct scene bounds at table height.
+The static cameras sit where RLBench's ``task_design.ttt`` puts them, as PerAct's released data record them
+(``rlbench-format.md`` section 3.3: each camera's position, optical axis and 40 deg field of view, near / far planes;
+the roll follows from a level image x axis, which matches every recorded rotation); the table top is at 0.750 m
+as in those data. The wrist camera is on the hand (``robot.py``).
 """
 
 from __future__ import annotations
@@ -15,7 +15,9 @@ from dm_control import mjcf
 
 from ..geometry import SCENE_BOUNDS, look_at, matrix_to_quat
 
-TABLE_HEIGHT = 0.752  # RLBench: every task base sits at z = 0.752
+TABLE_HEIGHT = 0.750  # RLBench's table top (PerAct's data: world z of the table surface)
+# the scene's version: demos rendered under another one (other cameras or table) are not reused (2: RLBench's poses)
+SCENE_VERSION = 2
 TABLE_HALF_SIZE = (0.75, 0.9, 0.02)
 TABLE_CENTER_XY = (0.2, 0.0)
 ROBOT_BASE_POS = (-0.27, 0.0, TABLE_HEIGHT)  # RLBench: joint-1 axis at about (-0.268, -0.006) on the table
@@ -27,23 +29,43 @@ Z_FAR = 10.0
 
 @dataclass(frozen=True)
 class CameraSpec:
+    """A static camera looking from ``eye`` towards ``target`` (image x level), ``fovy`` degrees, and the near / far
+    planes (m) that RLBench records for it (the RLBench exporter packs depth between them)."""
+
     name: str
     eye: tuple[float, float, float]
     target: tuple[float, float, float]
     fovy: float = 45.0
+    near: float = Z_NEAR
+    far: float = Z_FAR
+
+
+def rlbench_camera(name: str, eye, axis, fovy: float, far: float) -> CameraSpec:
+    """RLBench's camera at ``eye`` looking along ``axis`` (its position and optical axis in PerAct's data)."""
+    target = tuple(float(e + a) for e, a in zip(eye, axis, strict=True))
+    return CameraSpec(name, eye=tuple(float(e) for e in eye), target=target, fovy=fovy, near=0.01, far=far)
 
 
 POLICY_CAMERAS = ("front", "left_shoulder", "right_shoulder", "wrist")
 
+# RLBench's poses (rlbench-format.md section 3.3): the columns "optical axis" and "near / far" of its table
 STATIC_CAMERAS = (
-    CameraSpec("front", eye=(1.5, 0.0, 1.8), target=(0.2, 0.0, 0.95), fovy=50.0),
-    CameraSpec("left_shoulder", eye=(-0.45, 0.62, 1.72), target=(0.35, -0.05, 0.78), fovy=50.0),
-    CameraSpec("right_shoulder", eye=(-0.45, -0.62, 1.72), target=(0.35, 0.05, 0.78), fovy=50.0),
+    rlbench_camera("front", eye=(1.35, 0.0, 1.58), axis=(-0.9063, 0.0, -0.4226), fovy=40.0, far=4.5),
+    rlbench_camera("left_shoulder", eye=(-0.175, 0.2, 1.98), axis=(0.4162, -0.0734, -0.9063), fovy=40.0, far=3.2),
+    rlbench_camera("right_shoulder", eye=(-0.175, -0.2, 1.98), axis=(0.4162, 0.0734, -0.9063), fovy=40.0, far=3.2),
 )
-# RLBench's fifth camera: stored in its datasets, used by no policy here (only the RLBench exporter renders it).
-# Pose of RLBench's cam_overhead as found in PerAct's data (rlbench-format.md section 3.3: eye (-0.175, 0, 2.43),
-# optical axis (0.423, 0, -0.906), 40 deg field of view); the target is where that axis meets the table.
-OVERHEAD_CAMERA = CameraSpec("overhead", eye=(-0.175, 0.0, 2.43), target=(0.609, 0.0, 0.75), fovy=40.0)
+# RLBench's fifth camera: stored in its datasets, used by no policy here (only the RLBench exporter renders it)
+OVERHEAD_CAMERA = rlbench_camera("overhead", eye=(-0.175, 0.0, 2.43), axis=(0.4226, 0.0, -0.9063), fovy=40.0, far=3.3)
+# RLBench's wrist camera planes (its pose is in robot.py)
+WRIST_NEAR_FAR = (0.01, 3.5)
+
+
+def camera_planes(name: str) -> tuple[float, float]:
+    """The near / far planes (m) RLBench records for camera ``name`` (the renderer's own for any other camera)."""
+    if name == "wrist":
+        return WRIST_NEAR_FAR
+    spec = {c.name: c for c in STATIC_CAMERAS + (OVERHEAD_CAMERA,)}.get(name)
+    return (spec.near, spec.far) if spec is not None else (Z_NEAR, Z_FAR)
 
 
 def nerf_ring(num_views: int = 19, radius: float = 1.25, center=(0.2, 0.0, 0.8), heights=(0.45, 0.8),
@@ -120,3 +142,21 @@ def build_arena(config: ArenaConfig | None = None) -> mjcf.RootElement:
     root.worldbody.add("site", name="scene_bounds", type="box", pos=(b[:3] + b[3:]) / 2, size=(b[3:] - b[:3]) / 2,
                        rgba=(0, 0, 1, 0.05), group=5)
     return root
+
+
+def outside_view(model, data, camera: str, points_N3: np.ndarray, image_size: int = 128) -> np.ndarray:
+    """Which of ``points_N3`` (world, m) do not project inside ``camera``'s square image (bool [N])."""
+    import mujoco
+
+    cam = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+    if cam < 0:
+        raise ValueError(f"no camera {camera!r} in the model")
+    # MuJoCo's camera frame (x right, y up, looking along -z) to image coordinates (u right, v down)
+    rel = (np.asarray(points_N3, dtype=np.float64) - data.cam_xpos[cam]) @ data.cam_xmat[cam].reshape(3, 3)
+    depth = -rel[:, 2]
+    f = 0.5 * image_size / np.tan(np.radians(model.cam_fovy[cam]) / 2.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = 0.5 * image_size + f * rel[:, 0] / depth
+        v = 0.5 * image_size - f * rel[:, 1] / depth
+    return ~((depth > 0) & (u >= 0) & (u < image_size) & (v >= 0) & (v < image_size))
+

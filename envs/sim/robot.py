@@ -20,6 +20,7 @@ import importlib.util
 import os
 from dataclasses import dataclass
 
+import mujoco
 import numpy as np
 from dm_control import mjcf
 
@@ -95,6 +96,26 @@ class PandaNames:
 NAMES = PandaNames()
 
 
+# RLBench's wrist camera in its tip frame: position (m) and optical axis, 60 deg field of view
+WRIST_CAMERA_IN_TCP = (-0.050, 0.002, -0.092)
+WRIST_CAMERA_AXIS = (0.087, 0.0, 0.996)
+
+
+def wrist_camera_quat() -> np.ndarray:
+    """MuJoCo quaternion (in the hand frame, whose axes the TCP shares) of a camera looking along
+    :data:`WRIST_CAMERA_AXIS`: the tool axis tilted about the hand's y axis, image x along the tilted hand x (RLBench
+    records the axis, not the roll; this is the roll of a camera mounted by that tilt alone)."""
+    z_cv = np.asarray(WRIST_CAMERA_AXIS, dtype=np.float64)
+    z_cv = z_cv / np.linalg.norm(z_cv)
+    y_cv = np.array([0.0, 1.0, 0.0])
+    x_cv = np.cross(y_cv, z_cv)
+    # OpenCV axes (x right, y down, z forward) to MuJoCo's (x right, y up, looking along -z)
+    rot = np.stack([x_cv, -y_cv, -z_cv], axis=1)
+    quat = np.empty(4)
+    mujoco.mju_mat2Quat(quat, rot.reshape(-1))
+    return quat
+
+
 def build_panda(name: str = "panda", wrist_fovy: float = 60.0) -> mjcf.RootElement:
     """Build the Panda MJCF model (robot only; attach it to an arena)."""
     mesh_dir = panda_mesh_dir()
@@ -139,9 +160,9 @@ def build_panda(name: str = "panda", wrist_fovy: float = 60.0) -> mjcf.RootEleme
         "site", name=NAMES.grasp_site, type="box", pos=(0, 0, TCP_OFFSET - 0.0125),
         size=(0.01, 0.05, 0.0225), rgba=(0, 1, 0, 0), group=5,
     )
-    # Wrist camera behind the fingers looking along the tool axis (RLBench: FOV 60 deg, near 0.01 m).
-    # MuJoCo cameras look along -z with y up; rotate pi about x so the camera looks along the tool +z axis.
-    hand.add("camera", name=NAMES.wrist_camera, pos=(0.05, 0.0, 0.04), quat=(0.0, 1.0, 0.0, 0.0), fovy=wrist_fovy)
+    # Wrist camera where RLBench's is in the tip frame (the TCP's axes; rlbench-format.md section 3.3)
+    hand.add("camera", name=NAMES.wrist_camera, pos=tuple(np.add((0.0, 0.0, TCP_OFFSET), WRIST_CAMERA_IN_TCP)),
+             quat=wrist_camera_quat(), fovy=wrist_fovy)
 
     for side, sign in ((0, 1.0), (1, -1.0)):
         finger = hand.add(

@@ -103,6 +103,15 @@ class Sim:
         return self.geoms_with_prefix(ROBOT_PREFIX)
 
     @cached_property
+    def task_geoms(self) -> list[int]:
+        """The visible geoms of the task's props: neither the robot's, the table's nor the world body's (floor)."""
+        m = self.model
+        robot, table = set(self.robot_geoms), self.body_id("table")
+        return [g for g in range(m.ngeom)
+                if m.geom_bodyid[g] != 0 and g not in robot and m.geom_bodyid[g] != table
+                and m.geom_rgba[g][3] > 0 and m.geom_group[g] < 3]
+
+    @cached_property
     def pad_geoms(self) -> tuple[int, int]:
         return tuple(self.geom_id(ROBOT_PREFIX + p) for p in PANDA.finger_pads)
 

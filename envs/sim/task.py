@@ -52,6 +52,9 @@ class Task(abc.ABC):
     base_yaw_range: ClassVar[tuple[float, float]] = (-np.pi, np.pi)
     base_xy_range: ClassVar[tuple[tuple[float, float], tuple[float, float]]] = ((0.05, 0.35), (-0.2, 0.2))
     max_placement_attempts: ClassVar[int] = 20
+    # geom name prefixes allowed outside the front camera's view (a tall prop's top; every other prop part must be
+    # in view, as RLBench's scenes are)
+    out_of_view_ok: ClassVar[tuple[str, ...]] = ()
     #: prop model names the optional magic grasp (off by default) may attach (RLBench's registered graspables)
     graspables: ClassVar[tuple[str, ...]] = ()
     #: evaluation-only tasks (the generalization variants) are never used for training

@@ -114,6 +114,8 @@ class OpenFridge(Task):
     num_variations = 1
     templates = ("open fridge", "grip the handle and slide the fridge door open", "open the fridge door")
     base_yaw_range = (-np.pi / 4, np.pi / 4)
+    # the cabinet's and the top door's upper edges, above the front view's top edge (about 1.5 m there) as in RLBench
+    out_of_view_ok = ("fridge/fridge_2", "fridge/fridge_3", "fridge/fridge_7", "fridge_top_door/fridge_top_door_3")
     #: for this task, the spawn box of the fridge footprint's centre (see sample_base_pose)
     base_xy_range = ((0.30, 0.60), (-0.35, 0.35))
     TOP_JOINT = joint_name("fridge_top_door", "joint")

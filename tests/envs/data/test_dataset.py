@@ -5,6 +5,7 @@ import os
 import shutil
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -157,6 +158,24 @@ def test_a_second_collector_of_the_same_folder_waits_for_the_first(tmp_path):
     assert read_metadata(out).to_json()["demos_per_task"] == {"phone_on_base": 1}
 
 
+def test_a_dataset_of_another_scene_version_is_not_completed(tmp_path):
+    """Demos rendered under other cameras or another table are refused, not mixed with new ones."""
+    import json
+
+    from nsactor.envs.sim.arena import SCENE_VERSION
+
+    out = tmp_path / "demos"
+    cfg = CollectionConfig(tasks=["phone_on_base"], demos_per_task=1, out=str(out), workers=1, seed=0,
+                           progress=False, **SMALL)
+    collect_demos(cfg)
+    assert read_metadata(out).collection["scene_version"] == SCENE_VERSION
+    meta = json.loads((out / "metadata.json").read_text())
+    meta["collection"]["scene_version"] = SCENE_VERSION - 1
+    (out / "metadata.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match=f"scene version {SCENE_VERSION - 1}"):
+        collect_demos(replace(cfg, demos_per_task=2))
+
+
 def _copy(src, tmp_path):
     dst = tmp_path / "copy"
     shutil.copytree(src, dst)
@@ -274,9 +293,9 @@ def test_se3_augmentation_keeps_labels_consistent_with_the_scene(dataset):
     for D in (100, 48):
         np.testing.assert_array_equal(point_to_voxel_index(batch[K.ACTION, K.POSITION], grid_size=D),
                                       point_to_voxel_index(batch[K.ACTION, K.POSITION].numpy(), grid_size=D))
-        close = np.abs(point_to_voxel_index(moved, grid_size=D)
-                       - point_to_voxel_index(batch[K.ACTION, K.POSITION], grid_size=D)).max(-1) == 0
-        assert close.mean() >= 0.9  # the executed TCP is within ~1 mm of the goal, rarely across a voxel face
+    # the executed TCP (the next keyframe's pose, moved by the same perturbation) is within a few mm of the goal
+    dist_m = (moved - batch[K.ACTION, K.POSITION]).norm(dim=-1)
+    assert float(dist_m.max()) < 0.005, dist_m
     yaw = torch.atan2(T[:, 1, 0], T[:, 0, 0])
     q_yaw = torch.stack([torch.cos(yaw / 2), 0 * yaw, 0 * yaw, torch.sin(yaw / 2)], -1)
     from nsactor.envs.geometry import quat_angle_deg, quat_multiply

@@ -32,6 +32,7 @@ from nsactor.envs.data.rlbench import (
 )
 from nsactor.envs.data.rlbench_export import ExportConfig, export_rlbench
 from nsactor.envs.data.rlbench_import import ImportConfig, import_rlbench
+from nsactor.envs.sim.arena import camera_planes
 from nsactor.envs.sim.rendering import depth_to_points
 from PIL import Image
 
@@ -194,7 +195,9 @@ def _assert_same(ours: Path, imp: Path, exported: dict, imported: dict):
             pa, pb = (depth_to_points(r["cameras", cam, "depth"].float().numpy(),
                                       r["cameras", cam, "intrinsics"].numpy(), r["cameras", cam, "extrinsics"].numpy())
                       for r in (ra, rb))
-            assert np.abs(pa - pb).max() <= 1e-3, (ea.task, cam)
+            # RLBench stores depth between the camera's near and far planes: pixels beyond far come back at far
+            near = ra["cameras", cam, "depth"].float().numpy() < camera_planes(cam)[1] - 1e-3
+            assert near.mean() > 0.5 and np.abs(pa - pb)[near].max() <= 1e-3, (ea.task, cam)
 
 
 @pytest.fixture(scope="module")

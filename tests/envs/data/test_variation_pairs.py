@@ -56,7 +56,7 @@ def test_paired_scenes_share_the_layout_where_a_variation_alone_would_be_placed_
     from nsactor.envs.seeding import episode_seeds
 
     task = "slide_block_to_color_target"
-    seeds = episode_seeds(0, task, 4)
+    seeds = episode_seeds(0, task, 12)
     plain, paired = make_env(task, **SMALL), make_env(task, variations_per_scene=4, **SMALL)
     moved = 0
     for s in seeds:
@@ -71,7 +71,7 @@ def test_paired_scenes_share_the_layout_where_a_variation_alone_would_be_placed_
         moved += len(plain_layouts) > 1
         plain.reset_scene(s)
         paired.reset_scene(s)
-    assert moved >= 1  # the case pairing exists for (seeds 0 and 3 of this stream, measured)
+    assert moved >= 1  # the case pairing exists for (some seeds of this stream, measured)
     plain.close()
     paired.close()
 
