@@ -21,7 +21,7 @@ from torchrl.envs import EnvBase
 
 from . import keys as K
 from .geometry import SCENE_BOUNDS
-from .sim.arena import POLICY_CAMERAS, ROBOT_BASE_POS, ArenaConfig, build_arena, nerf_ring, outside_view
+from .sim.arena import POLICY_CAMERAS, ROBOT_BASE_POS, ArenaConfig, build_arena, nerf_ring, props_out_of_view
 from .sim.execution import ExecutionConfig, KeyframeExecutor, Outcome
 from .sim.ik import PandaIK
 from .sim.props import yaw_quat
@@ -364,19 +364,9 @@ class PandaKeyframeEnv(EnvBase):
         self.executor.recording.append(sim)
 
     def out_of_view(self) -> list[str]:
-        """The task's prop geoms whose centres fall outside the front camera's image or the scene bounds (a placement
-        with any is redrawn; ``Task.out_of_view_ok`` names the parts allowed out)."""
-        sim, task = self.sim, self.task
-        m, d = sim.model, sim.data
-        geoms = [g for g in sim.task_geoms
-                 if not (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or "").startswith(task.out_of_view_ok)]
-        if not geoms:
-            return []
-        pts = d.geom_xpos[geoms]
-        out = outside_view(m, d, "front", pts, self.image_size)
-        out |= ~((pts >= SCENE_BOUNDS[:3]) & (pts <= SCENE_BOUNDS[3:])).all(-1)
-        return [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or f"geom {g}"
-                for g, o in zip(geoms, out, strict=True) if o]
+        """The task's prop geoms whose centres leave the front image or the scene bounds (such a placement is redrawn;
+        ``Task.out_of_view_ok`` names the parts allowed out)."""
+        return props_out_of_view(self.sim, self.task.out_of_view_ok, SCENE_BOUNDS, self.image_size)
 
     def _reset_robot(self) -> None:
         m, d = self.sim.model, self.sim.data

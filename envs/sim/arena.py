@@ -160,3 +160,18 @@ def outside_view(model, data, camera: str, points_N3: np.ndarray, image_size: in
         v = 0.5 * image_size - f * rel[:, 1] / depth
     return ~((depth > 0) & (u >= 0) & (u < image_size) & (v >= 0) & (v < image_size))
 
+
+def props_out_of_view(sim, allowed: tuple[str, ...], bounds, image_size: int = 128, camera: str = "front") -> list[str]:
+    """Names of the task's prop geoms (``Sim.task_geoms``, but those starting with one of ``allowed``) whose centres
+    fall outside ``camera``'s image or the box ``bounds`` (x0, y0, z0, x1, y1, z1)."""
+    import mujoco
+
+    m, d = sim.model, sim.data
+    names = {g: mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or f"geom {g}" for g in sim.task_geoms}
+    geoms = [g for g, n in names.items() if not n.startswith(tuple(allowed))]
+    if not geoms:
+        return []
+    pts, b = d.geom_xpos[geoms], np.asarray(bounds, dtype=np.float64)
+    out = outside_view(m, d, camera, pts, image_size) | ~((pts >= b[:3]) & (pts <= b[3:])).all(-1)
+    return [names[g] for g, o in zip(geoms, out, strict=True) if o]
+
