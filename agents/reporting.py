@@ -137,6 +137,51 @@ def bar_chart(runs: list[dict], path: str | Path) -> None:
     plt.close(fig)
 
 
+def curve_markdown(points: list[dict]) -> str:
+    """The success-against-training-minutes table: one row per point (mean over its seeds, each seed, per task)."""
+    if not points:
+        return ""
+    seeds = list(points[0]["seeds"])
+    tasks = [t for t, _ in TABLE_COLUMNS + GENERALIZATION_COLUMNS if t in points[0]["seeds"][seeds[0]]["tasks"]]
+    tasks += [t for t in points[0]["seeds"][seeds[0]]["tasks"] if t not in tasks]
+    labels = dict(TABLE_COLUMNS + GENERALIZATION_COLUMNS)
+    head = ["training minutes", "step", "mean"] + [f"seed {s}" for s in seeds] + [labels.get(t, t) for t in tasks]
+    out = ["", "## Success against training minutes (mean over the evaluation seeds, %)", "",
+           "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for p in points:
+        per_task = [100 * np.mean([p["seeds"][s]["tasks"][t] for s in seeds]) for t in tasks]
+        cells = [f"{p['minutes']:.0f}", str(p["step"]), f"**{100 * p['mean_success']:.1f}**"]
+        cells += [f"{100 * p['seeds'][s]['mean_success']:.1f}" for s in seeds] + [f"{v:.0f}" for v in per_task]
+        out.append("| " + " | ".join(cells) + " |")
+    return "\n".join(out) + "\n"
+
+
+def success_curve(points: list[dict], path: str | Path) -> None:
+    """Mean success against training minutes: one marker per evaluation seed, the line through their mean."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    minutes = [p["minutes"] for p in points]
+    for seed in points[0]["seeds"]:
+        ax.plot(minutes, [100 * p["seeds"][seed]["mean_success"] for p in points], ls="none", marker="o", ms=4,
+                alpha=0.6, label=f"evaluation seed {seed}")
+    ax.plot(minutes, [100 * p["mean_success"] for p in points], lw=1.8, marker="s", color="k", label="mean")
+    for m, p in zip(minutes, points, strict=True):
+        ax.annotate(f"{100 * p['mean_success']:.1f}", (m, 100 * p["mean_success"]), textcoords="offset points",
+                    xytext=(0, 6), ha="center", fontsize=8)
+    ax.set_xlabel("training minutes (the training clock; evaluations excluded)")
+    ax.set_ylabel("mean success over the tasks (%)")
+    ax.set_ylim(0, 100)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 SCALARS_FILE = "scalars.csv"  # one per logger experiment (``<log_dir>/<exp_name>/scalars.csv``)
 SCALARS_HEADER = ("step", "name", "value")
 

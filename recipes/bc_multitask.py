@@ -26,7 +26,15 @@ from nsactor.agents.diagnostics import heldout_accuracy
 from nsactor.agents.distributed import data_parallel, init_distributed
 from nsactor.agents.nsactor import count_parameters
 from nsactor.agents.nsactor import make_optimizer as make_lamb
-from nsactor.agents.reporting import bar_chart, make_logger, read_csv_logger, results_markdown, training_curves
+from nsactor.agents.reporting import (
+    bar_chart,
+    curve_markdown,
+    make_logger,
+    read_csv_logger,
+    results_markdown,
+    success_curve,
+    training_curves,
+)
 from nsactor.agents.rerun_viz import RerunEpisodeLogger, rerun_mode, show_recordings
 from nsactor.agents.training import (
     TrainingClock,
@@ -55,10 +63,11 @@ from tqdm import tqdm
 
 
 # --------------------------------------------------------------------------------------------
-def make_env_config(cfg: DictConfig, tasks: list[str], episodes: int) -> EvalConfig:
-    """Evaluation envs: the policy cameras at the training image size, no extra views."""
+def make_env_config(cfg: DictConfig, tasks: list[str], episodes: int, seed: int | None = None) -> EvalConfig:
+    """Evaluation envs: the policy cameras at the training image size, no extra views (``seed``: eval.seed)."""
     eval_cfg, data_cfg = cfg.eval, cfg.data
-    return EvalConfig(tasks=tasks, episodes_per_task=episodes, workers=int(eval_cfg.workers), seed=int(eval_cfg.seed),
+    seed = int(eval_cfg.seed) if seed is None else int(seed)
+    return EvalConfig(tasks=tasks, episodes_per_task=episodes, workers=int(eval_cfg.workers), seed=seed,
                       max_keyframes=int(eval_cfg.max_keyframes), engine=str(eval_cfg.engine),
                       ray_address=cfg.ray.address, progress=bool(cfg.progress),
                       env_kwargs=dict(cameras=tuple(data_cfg.cameras), image_size=int(data_cfg.image_size),
@@ -84,12 +93,39 @@ def make_optimizer(train_cfg: DictConfig, loss):
                      name=str(train_cfg.optimizer))
 
 
-def evaluate(checkpoint: Path, cfg: DictConfig, tasks: list[str], episodes: int, out: Path | None, rerun: str):
+def evaluate(checkpoint: Path, cfg: DictConfig, tasks: list[str], episodes: int, out: Path | None, rerun: str,
+             seed: int | None = None):
     hook = RerunEpisodeLogger(out / "rerun") if (out is not None and rerun != "off") else None
     factory = functools.partial(load_policy, policy_source(checkpoint, cfg.eval.engine), hook is not None)
-    res = evaluate_policy(factory, make_env_config(cfg, tasks, episodes), episode_hook=hook)
+    res = evaluate_policy(factory, make_env_config(cfg, tasks, episodes, seed), episode_hook=hook)
     res["checkpoint"] = str(checkpoint)
     return res
+
+
+def curve_point(checkpoint: Path, cfg: DictConfig, tasks: list[str], step: int, seconds: float,
+                done: dict[int, dict] | None = None) -> dict:
+    """One point of the success-against-training-minutes curve: ``checkpoint`` on every ``eval.curve_seeds`` seed
+    (``eval.episodes_per_task`` each); ``done`` holds results already measured for some seeds (the final's)."""
+    point = {"minutes": seconds / 60.0, "step": step, "checkpoint": checkpoint.name, "seeds": {}}
+    for seed in curve_seeds(cfg):
+        res = (done or {}).get(seed) or evaluate(checkpoint, cfg, tasks, int(cfg.eval.episodes_per_task), None,
+                                                 "off", seed)
+        point["seeds"][str(seed)] = {"mean_success": res["mean_success"],
+                                     "tasks": {t: r["success_rate"] for t, r in res["tasks"].items()}}
+    point["mean_success"] = sum(v["mean_success"] for v in point["seeds"].values()) / len(point["seeds"])
+    return point
+
+
+def curve_seeds(cfg: DictConfig) -> list[int]:
+    return [int(s) for s in (cfg.eval.get("curve_seeds") or [cfg.eval.seed])]
+
+
+def eval_minutes(cfg: DictConfig) -> list[float]:
+    """The training-clock minutes of the curve's evaluations, ascending (train.eval_minutes, positive)."""
+    marks = [float(m) for m in (cfg.train.get("eval_minutes") or [])]
+    if any(m <= 0 for m in marks):
+        raise ValueError(f"train.eval_minutes must be positive training-clock minutes, got {marks}")
+    return sorted(marks)
 
 
 # --------------------------------------------------------------------------------------------
@@ -109,6 +145,7 @@ def main(cfg: DictConfig) -> None:
     model_cfg = model_config(cfg.model, cfg.data.cameras)
     settings = data_settings(cfg.data, model_cfg, cfg.train)  # the rows hold what this model reads
     dagger = DaggerConfig.of(cfg.train)
+    marks = eval_minutes(cfg)  # the success-against-minutes curve: full evaluations at these training minutes
     # Rank 0 collects the demos and pretrains the tokenizer; the other ranks then open what it wrote.
     if not ctx.is_main:
         ctx.barrier()
@@ -177,6 +214,7 @@ def main(cfg: DictConfig) -> None:
         return budget_fraction(step, steps, clock.seconds(), budget_s)
 
     round_starts = dagger.round_starts(1.0)
+    metrics.setdefault("curve", [])
     while step < steps and not ctx.any(budget_s is not None and clock.seconds() >= budget_s):
         done_rounds = len(metrics["dagger"]["rounds"])
         if done_rounds < len(round_starts) and progress() >= round_starts[done_rounds]:
@@ -222,6 +260,15 @@ def main(cfg: DictConfig) -> None:
             checkpoint(last)
             if logger is not None:
                 logger.log_metrics({"eval/mean_success": res["mean_success"]}, step=step)
+        done_marks = len(metrics["curve"])
+        if done_marks < len(marks) and clock.seconds() >= 60.0 * marks[done_marks] and ctx.is_main:
+            clock.pause()
+            path = out / "checkpoints" / f"minutes_{marks[done_marks]:g}.pt"
+            checkpoint(path)
+            metrics["curve"].append(curve_point(path, cfg, tasks, step, clock.seconds()))
+            print(f"curve: {metrics['curve'][-1]['mean_success']:.3f} at {marks[done_marks]:g} training minutes")
+            checkpoint(last)
+            clock.resume()
     bar.close()
     checkpoint(last)  # where a budget stopped it (resume=true then ends at once)
     timings["train_s"] = time.perf_counter() - t_train
@@ -261,13 +308,17 @@ def main(cfg: DictConfig) -> None:
     if gen_tasks and int(cfg.eval.generalization_episodes) > 0:
         gen = evaluate(final, cfg, gen_tasks, int(cfg.eval.generalization_episodes), out, rerun_mode(cfg.rerun))
         res["generalization"] = {t: r for t, r in gen["tasks"].items()}
+    if marks and eval_tasks:  # the curve's last point: the final checkpoint on every curve seed
+        metrics["curve"] = [p for p in metrics["curve"] if p["checkpoint"] != final.name] + [  # once, on a resume too
+            curve_point(final, cfg, eval_tasks, step, clock.seconds(), done={int(cfg.eval.seed): res})]
     timings["eval_s"] = time.perf_counter() - t_eval
     timings["total_s"] = time.perf_counter() - t_start
     res["timings"] = timings
     atomic_write_json(out / "eval.json", {k: res[k] for k in ("checkpoint", "seed", "tasks", "mean_success",
                                                                "episodes_per_second")} | {
         "generalization": res.get("generalization", {}), "timings": timings, "episodes": res["episodes"],
-        "failed_by_error": res["failed_by_error"]} | ({"heldout_accuracy": heldout} if heldout is not None else {}))
+        "failed_by_error": res["failed_by_error"]} | ({"heldout_accuracy": heldout} if heldout is not None else {})
+        | ({"curve": metrics["curve"]} if marks else {}))
     if logger is not None:
         logger.log_metrics({"eval/mean_success": res["mean_success"]}, step=step)
 
@@ -280,11 +331,16 @@ def main(cfg: DictConfig) -> None:
            "data": settings | {"perturb": OmegaConf.to_container(cfg.data.get("perturb") or {}, resolve=True)},
            "episodes_per_task": int(cfg.eval.episodes_per_task),
            "generalization_episodes": int(cfg.eval.generalization_episodes), "tokenizer": tok_info}
+    if marks:
+        run["curve"] = metrics["curve"]
     if imported is not None:
         run |= {"data_source": {"rlbench": str(imported)}, "heldout_accuracy": heldout}
     atomic_write_json(out / "run.json", run)
-    (out / "results.md").write_text(results_markdown([run]) + _heldout_note(heldout) + _timing_note(timings))
+    (out / "results.md").write_text(results_markdown([run]) + _heldout_note(heldout) + _timing_note(timings)
+                                    + (curve_markdown(metrics["curve"]) if marks else ""))
     bar_chart([run], out / "success_per_task.png")
+    if marks:
+        success_curve(metrics["curve"], out / "success_vs_minutes.png")
     if cfg.logger.backend == "csv":
         series = read_csv_logger(out / "logs")
         training_curves(series, out / "training_losses.png",

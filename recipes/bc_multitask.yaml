@@ -75,6 +75,8 @@ train:                        # -> the training loop
   log_every: 25
   eval_every: 5000            # intermediate evaluations (Table II best checkpoint); 0 = final only
   eval_episodes: 5            # episodes per task of the intermediate evaluations
+  eval_minutes: []            # training-clock minutes of full evaluations (eval.episodes_per_task on every
+                              # eval.curve_seeds seed) for success_vs_minutes.png; [] = no curve (bc_multitask_4h)
   dagger:                     # expert-labelled policy rollouts (DAgger) between phases of training
     rounds: 0                 # 0 = off
     episodes_per_task: 0      # policy rollouts per task and round on fresh training scenes (0 = off)
@@ -91,6 +93,7 @@ eval:                         # -> nsactor.envs.data.evaluation.evaluate_policy
   episodes_per_task: 25
   workers: 2
   seed: 1000                  # evaluation scenes are disjoint from the training demos' seeds
+  curve_seeds: null           # the evaluation seeds of each train.eval_minutes point and the end (null: [seed])
   generalization: true        # Table III on the four unseen variants
   generalization_episodes: 20
   max_keyframes: 25

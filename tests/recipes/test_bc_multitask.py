@@ -213,6 +213,47 @@ def test_a_wall_clock_budget_stops_early_and_the_report_states_the_steps_run(tmp
     assert f"{run['steps']} training steps" in text and "100000 training steps" not in text
 
 
+def test_the_success_curve_evaluates_at_training_minutes_on_every_seed_once(tmp_path, data_dir):
+    out = tmp_path / "run"
+    args = [TASKS, *SMALL, f"data.dir={data_dir}", f"out={out}", "train.steps=12", "train.minutes=null",
+            "train.eval_minutes=[0.0001]", "eval.curve_seeds=[1000,2000]", "train.checkpoint_every=1000",
+            "train.eval_every=0", "eval.episodes_per_task=1", "eval.generalization=false"]
+    _run(args)
+    run = json.loads((out / "run.json").read_text())
+    mark, end = run["curve"]
+    # the mark is evaluated at its first step past 0.006 s of the clock, the end at the last step, on both seeds
+    assert 1 <= mark["step"] < end["step"] == 12 and mark["checkpoint"] == "minutes_0.0001.pt"
+    assert (out / "checkpoints" / "minutes_0.0001.pt").exists() and end["checkpoint"] == "final.pt"
+    for point in (mark, end):
+        assert set(point["seeds"]) == {"1000", "2000"}
+        assert set(point["seeds"]["1000"]["tasks"]) == {"phone_on_base", "slide_block_to_color_target"}
+        assert point["mean_success"] == pytest.approx(np.mean([v["mean_success"] for v in point["seeds"].values()]))
+    # the final's seed is the recipe's own final evaluation, not a second one
+    assert end["seeds"]["1000"]["mean_success"] == json.loads((out / "eval.json").read_text())["mean_success"]
+    assert (out / "success_vs_minutes.png").stat().st_size > 0
+    assert "Success against training minutes" in (out / "results.md").read_text()
+    _run(args + ["resume=true"])  # a finished run resumed: its end point is replaced, not added
+    assert [p["checkpoint"] for p in json.loads((out / "run.json").read_text())["curve"]] == [
+        "minutes_0.0001.pt", "final.pt"]
+
+
+def test_a_negative_curve_minute_is_refused_in_one_line(tmp_path):
+    proc = subprocess.run([sys.executable, "recipes/bc_multitask.py", f"out={tmp_path}", "train.eval_minutes=[-1]"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1 and proc.stderr.strip().splitlines() == [
+        "error: train.eval_minutes must be positive training-clock minutes, got [-1.0]"]
+
+
+def test_the_four_hour_config_is_the_default_with_the_seeds_protocol():
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(ROOT / "recipes"), version_base="1.3"):
+        four, hour = compose("bc_multitask_4h"), compose("bc_multitask")
+    assert four.demos_per_task == 50 and four.train.minutes == 240 and list(four.train.eval_minutes) == [60, 120]
+    assert list(four.eval.curve_seeds) == [1000, 2000] and four.eval.episodes_per_task == 25
+    assert four.model == hour.model and four.train.lr == hour.train.lr and four.data == hour.data
+
+
 def _diagnose_recipe():
     """The analysis library ``recipes/diagnose.py`` runs."""
     from nsactor.agents import diagnostics

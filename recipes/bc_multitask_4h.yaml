@@ -1,0 +1,19 @@
+# python recipes/bc_multitask.py --config-name bc_multitask_4h               (4 training hours on the 2 cores)
+# python recipes/bc_multitask.py --config-name bc_multitask_4h resume=true   (continue it after a kill)
+# The default with the seed's protocol: 50 demos per task, the training clock at 4 hours, full evaluations at
+# 1, 2 and 4 training hours on two evaluation seeds, success_vs_minutes.png and its table in results.md.
+defaults:
+  - bc_multitask
+  - _self_
+
+out: runs/bc_multitask_4h
+demos_per_task: 50            # the seed's and the paper's demos per task (the hour-long default: 10)
+
+train:
+  steps: 100000               # more than 4 hours hold at ~210 ms per step: the clock ends the run and the schedule
+  minutes: 240                # the training clock (evaluations and DAgger rounds do not count)
+  eval_every: 0               # the curve's evaluations replace the 5-episode ones
+  eval_minutes: [60, 120]     # the 240-minute point is the final evaluation
+
+eval:
+  curve_seeds: [1000, 2000]   # 25 episodes per task on each: two seeds halve the evaluation's own noise
