@@ -178,3 +178,49 @@ def model_suite(cfg, seed: int = 0) -> dict:
         out["paper_forward_s"] = time.perf_counter() - t0
         out["paper_forward_rss_gb"] = (proc.memory_info().rss - rss0) / 2**30
     return out
+
+
+def compile_suite(cfg, seed: int = 0) -> dict:
+    """``torch.compile`` of the whole training step against eager: the ``cpu`` preset's loss module compiled as one
+    (its forward and, through AOTAutograd, its backward), the same initial weights and batch. Reports the compile
+    time (the first ``warm_calls`` compiled steps, less one eager step each), both steps' medians in alternating
+    rounds, the first step's losses of both (the outputs' agreement) and the steps after which the compile has paid
+    for itself (``break_even_steps``; None when compiled is not faster)."""
+    torch.manual_seed(seed)
+    enc = language_encoder()
+    batch, labels = observation_batch(int(cfg.batch_size), nerf_views=0, seed=seed)
+    teacher = SemanticLabelTeacher(labels, enc)
+    model_cfg = cpu_variant("var", cfg.get("overrides"))
+    torch.manual_seed(seed)
+    _, eager_loss, eager_step = _train_step_of(model_cfg, enc, teacher, batch)
+    torch.manual_seed(seed)
+    compiled_actor = make_actor(model_cfg, enc)
+    compiled_loss = make_loss(compiled_actor, teacher)
+    compiled_loss.load_state_dict(eager_loss.state_dict())
+    optimizer = make_optimizer(compiled_loss)
+    lr = optimizer.param_groups[0]["lr"]
+    compiled = torch.compile(compiled_loss, mode=cfg.get("mode") or None)
+
+    def compiled_step():
+        train_step(compiled, optimizer, batch, lr)
+
+    with torch.no_grad():  # agreement of the first step's losses (the same weights, the same batch and draws)
+        torch.manual_seed(seed)
+        eager_first = eager_loss(batch.clone())
+        torch.manual_seed(seed)
+        t0 = time.perf_counter()
+        compiled_first = compiled(batch.clone())
+        no_grad_compile_s = time.perf_counter() - t0
+    diffs = {k: abs(float(eager_first[k]) - float(compiled_first[k])) for k in eager_first.keys()
+             if k.startswith("loss_")}
+    t0 = time.perf_counter()
+    for _ in range(int(cfg.warm_calls)):
+        compiled_step()
+    warm_s = time.perf_counter() - t0
+    ms = interleaved_ms({"eager": eager_step, "compiled": compiled_step}, int(cfg.repeats), 2)
+    compile_s = no_grad_compile_s + warm_s - int(cfg.warm_calls) * ms["compiled"] / 1000
+    saved_ms = ms["eager"] - ms["compiled"]
+    return {"compile_s": compile_s, "train_step_ms_eager": ms["eager"], "train_step_ms_compiled": ms["compiled"],
+            "speedup": ms["eager"] / ms["compiled"], "first_step_loss_abs_diff": diffs,
+            "break_even_steps": (1000 * compile_s / saved_ms) if saved_ms > 0 else None,
+            "batch_size": int(cfg.batch_size), "threads": torch.get_num_threads(), "mode": cfg.get("mode")}

@@ -11,6 +11,10 @@ random reachable keyframes, plus a per-task breakdown and the worst task.
 exports them in the PerAct layout with RLBench's five cameras (``export_episodes_per_s``, ``export_mb_per_episode``),
 then imports the front camera with 1 and 2 workers (``import_episodes_per_s``; spawn start-up included, as a user
 sees it). ``rlbench.src=DIR`` imports an existing RLBench folder instead (no collection, no export).
+
+``suite=compile`` times ``torch.compile`` of the whole training step (the loss module, forward and backward) against
+eager on the same weights and batch: ``compile_s``, both steps' medians, ``speedup``, the first step's loss
+differences and ``break_even_steps`` (``nsactor.agents.benchmarks.compile_suite``).
 """
 
 from __future__ import annotations
@@ -112,14 +116,18 @@ def rlbench_suite(cfg: DictConfig, seed: int) -> dict:
 def main(cfg: DictConfig) -> None:
     report = {"machine": {"platform": platform.platform(), "torch_threads": torch.get_num_threads()},
               "time": time.strftime("%Y-%m-%d %H:%M:%S")}
-    if cfg.suite not in ("sim", "model", "rlbench", "all"):
-        raise ValueError(f"suite must be one of sim, model, rlbench, all; got {cfg.suite!r}")
+    if cfg.suite not in ("sim", "model", "rlbench", "compile", "all"):
+        raise ValueError(f"suite must be one of sim, model, rlbench, compile, all; got {cfg.suite!r}")
     if cfg.suite in ("sim", "all"):
         report.update(sim_suite(cfg.sim, int(cfg.seed)))
     if cfg.suite in ("model", "all"):
         from nsactor.agents.benchmarks import model_suite
 
         report.update(model_suite(cfg.model, int(cfg.seed)))
+    if cfg.suite == "compile":  # not part of "all": minutes of compilation on a CPU
+        from nsactor.agents.benchmarks import compile_suite
+
+        report.update(compile_suite(cfg.compile, int(cfg.seed)))
     if cfg.suite == "rlbench":  # not part of "all": it writes a few hundred MB of PNGs
         report.update(rlbench_suite(cfg.rlbench, int(cfg.seed)))
     summary = {k: v for k, v in report.items() if isinstance(v, (int, float))}

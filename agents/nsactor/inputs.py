@@ -83,6 +83,11 @@ class PrepareInputs(TensorDictModuleBase):
         if self.current_rotation:
             if K.EE_POSE not in td.keys():
                 raise KeyError(f"NSactor (heads.current_rotation) needs the gripper pose {K.EE_POSE!r} in the input")
-            quat = td.get(K.EE_POSE)[:, 3:].detach().cpu().double().numpy()
-            td.set(A.CURRENT_ROT_BINS, torch.from_numpy(quat_to_discrete_euler(quat)).to(pts.device))
+            td.set(A.CURRENT_ROT_BINS, _rotation_bins(td.get(K.EE_POSE)[:, 3:]).to(pts.device))
         return td
+
+
+@torch.compiler.disable  # numpy on the host: torch.compile traces numpy as tensors, so it runs eager here
+def _rotation_bins(quat_B4: torch.Tensor) -> torch.Tensor:
+    """The discrete Euler bins of the gripper's quaternions (``envs.geometry.quat_to_discrete_euler``)."""
+    return torch.from_numpy(quat_to_discrete_euler(quat_B4.detach().cpu().double().numpy()))
