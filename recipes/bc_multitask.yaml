@@ -4,7 +4,7 @@ seed: 0
 out: runs/bc_multitask        # run folder: checkpoints, logs, eval.json, results.md, PNGs, rerun files
 resume: false                 # continue a killed run from out/checkpoints/last.pt
 tasks: train                  # training tasks: 'train' = the ten paper tasks
-demos_per_task: 10
+demos_per_task: 20            # 10 scenes x 2 variations (data.variations_per_scene): 56.3% against 10 demos' 43.3% (H14-C)
 progress: true
 threads: 2                    # torch threads for training
 
@@ -24,9 +24,9 @@ data:                         # -> nsactor.agents.training.make_dataset
     translation_m: 0.0        #   the clean labels; Gaussian std per axis (m), 0 = clean demos
     rotation_deg: 0.0         #   std of the rotation angle (deg)
     probability: 1.0          #   chance that a perturbable keyframe is perturbed
-  variations_per_scene: 1     # variation-paired demos: each scene recorded under this many of its task's variations
+  variations_per_scene: 2     # variation-paired demos: each scene recorded under this many of its task's variations
                               # (its own and the next; at most the task's count), so only the instruction tells the
-                              # target; demos_per_task counts demos (10 at 2: 5 scenes x 2); 1 = one per scene
+                              # target; demos_per_task counts demos (20 at 2: 10 scenes x 2); 1 = one per scene (H14-C)
   engine: local               # local | ray (collection workers as Ray actors, at ray.address)
 
 tokenizer:                    # -> nsactor.agents.training.make_tokenizer
@@ -40,9 +40,9 @@ tokenizer:                    # -> nsactor.agents.training.make_tokenizer
 model:                        # -> nsactor.agents.training.model_config
   preset: cpu                 # cpu | paper
   predictor: var              # var (NSactor) | none (ablation)
-  overrides: {}               # nested NSactorConfig fields, e.g. +model.overrides.fine.half_size=0.2;
-                              # +model.overrides.lang_norm=whiten: the instruction embedding whitened over the
-                              #   training vocabulary (off: inside the default's spread on ten tasks, experiments W);
+  overrides:                  # nested NSactorConfig fields, e.g. +model.overrides.fine.half_size=0.2;
+    lang_norm: whiten         # the instruction embedding whitened over the training vocabulary, with the paired
+                              #   demos (H14-C; model.overrides.lang_norm=none: the raw embedding);
                               # +model.overrides.time_octaves=0: PerAct's raw time input only (the preset's 4-octave
                               #   code is kept, experiments T4);
                               # +model.overrides.voxel_colour=saturation: colours weighted by saturation, so a small
@@ -68,8 +68,9 @@ train:                        # -> the training loop
   se3_augmentation: true
   se3_yaw_deg: 45.0           # augmentation yaw up to +-this (PerAct: 45); 180 probed on the full-circle tasks tap
                               # and slide: no held-out gain (experiments section 14)
-  se3_canonical_yaw: false    # true: an augmented label turned past +-90 deg of yaw flips to the
-                              # expert's canonical parallel-jaw grasp, for tasks whose labels all are (sampling.py)
+  se3_canonical_yaw: true     # true: an augmented label turned past +-90 deg of yaw flips to the
+                              # expert's canonical parallel-jaw grasp, for tasks whose labels all are (sampling.py;
+                              # H14-C)
   use_augmentation_frames: false  # PerAct demo-augmentation rows off: closed loop never sees them (experiments M1)
   checkpoint_every: 500
   log_every: 25

@@ -122,7 +122,7 @@ def test_killed_training_resumes_where_it_stopped(tmp_path, data_dir):
     out = tmp_path / "run"
     args = [TASKS, *SMALL, f"data.dir={data_dir}", f"out={out}", "train.steps=60", "train.log_every=1",
             "train.checkpoint_every=10", "train.eval_every=0", "eval.episodes_per_task=0", "train.lr=0.005",
-            "+model.overrides.lang_norm=whiten"]  # the whitening's fitted buffers must come back on resume too
+            "model.overrides.lang_norm=whiten"]  # the whitening's buffers must come back on resume
     proc = subprocess.Popen([sys.executable, "recipes/bc_multitask.py", *args], cwd=ROOT,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     last = out / "checkpoints" / "last.pt"
