@@ -43,6 +43,8 @@ model:                        # -> nsactor.agents.training.model_config
   overrides:                  # nested NSactorConfig fields, e.g. +model.overrides.fine.half_size=0.2;
     lang_norm: whiten         # the instruction embedding whitened over the training vocabulary, with the paired
                               #   demos (H14-C; model.overrides.lang_norm=none: the raw embedding);
+    translation_decode: local_mean  # the Q-weighted mean of the best voxel's 3x3x3 window, not its centre: decoding
+                              #   only; 60.5% against argmax's 56.3% on three evaluation seeds (LM-3);
                               # +model.overrides.time_octaves=0: PerAct's raw time input only (the preset's 4-octave
                               #   code is kept, experiments T4);
                               # +model.overrides.voxel_colour=saturation: colours weighted by saturation, so a small
