@@ -87,12 +87,12 @@ def test_smoke_full_pipeline_with_reports_and_rerun(tmp_path, data_dir):
     assert 0 <= slide["instruction_ignored_fraction"] <= 1
     sep = slide["condition_separation"]  # two slide instructions: different embeddings, conditions, FiLM
     assert len(set(sep["instructions"])) == 2 and sep["embedding"] > 0.05 and sep["condition"] > 0 and sep["film"] >= 0
-    # a checkpoint decodes as saved (argmax) unless evaluate.py's translation_decode overrides it
+    # a checkpoint decodes as saved (the default's local_mean) unless evaluate.py's translation_decode overrides it
     from nsactor.agents.training import load_policy
 
     final = str(out / "checkpoints" / "final.pt")
-    assert load_policy(final).module[1].cfg.translation_decode == "argmax"
-    assert load_policy(final, translation_decode="local_mean").module[1].cfg.translation_decode == "local_mean"
+    assert load_policy(final).module[1].cfg.translation_decode == "local_mean"
+    assert load_policy(final, translation_decode="argmax").module[1].cfg.translation_decode == "argmax"
     with pytest.raises(ValueError, match="translation_decode must be one of"):
         load_policy(final, translation_decode="mean")
     ev = json.loads((out / "eval.json").read_text())
