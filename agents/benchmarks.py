@@ -83,16 +83,18 @@ def cpu_variant(predictor: str, overrides=None) -> NSactorConfig:
     return model_config(group, NSactorConfig.cpu().cameras)
 
 
-def _train_step_of(model_cfg: NSactorConfig, enc, teacher, batch):
+def _train_step_of(model_cfg: NSactorConfig, enc, teacher, batch, wrap=None):
     """``(actor, loss, step)``: per ``step()`` call, the recipes' own training step on ``batch``
-    (:func:`nsactor.agents.training.train_step`: loss forward, the divergence check, backward, LAMB step)."""
+    (:func:`nsactor.agents.training.train_step`: loss forward, the divergence check, backward, LAMB step), on
+    ``wrap(loss)`` when given (e.g. ``torch.compile``)."""
     a = make_actor(model_cfg, enc)
     lo = make_loss(a, teacher)
     o = make_optimizer(lo)
     lr = o.param_groups[0]["lr"]
+    run = wrap(lo) if wrap is not None else lo
 
     def step():
-        train_step(lo, o, batch, lr)
+        train_step(run, o, batch, lr)
 
     return a, lo, step
 
@@ -193,17 +195,15 @@ def compile_suite(cfg, seed: int = 0) -> dict:
     model_cfg = cpu_variant("var", cfg.get("overrides"))
     torch.manual_seed(seed)
     _, eager_loss, eager_step = _train_step_of(model_cfg, enc, teacher, batch)
-    torch.manual_seed(seed)
-    compiled_actor = make_actor(model_cfg, enc)
-    compiled_loss = make_loss(compiled_actor, teacher)
-    compiled_loss.load_state_dict(eager_loss.state_dict())
-    optimizer = make_optimizer(compiled_loss)
-    lr = optimizer.param_groups[0]["lr"]
-    compiled = torch.compile(compiled_loss, mode=cfg.get("mode") or None)
+    wrapped = {}
 
-    def compiled_step():
-        train_step(compiled, optimizer, batch, lr)
+    def compile_loss(loss):  # the same initial weights as the eager loss
+        loss.load_state_dict(eager_loss.state_dict())
+        wrapped["loss"] = torch.compile(loss, mode=cfg.get("mode") or None)
+        return wrapped["loss"]
 
+    _, _, compiled_step = _train_step_of(model_cfg, enc, teacher, batch, wrap=compile_loss)
+    compiled = wrapped["loss"]
     with torch.no_grad():  # agreement of the first step's losses (the same weights, the same batch and draws)
         torch.manual_seed(seed)
         eager_first = eager_loss(batch.clone())
