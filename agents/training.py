@@ -296,13 +296,18 @@ def load_policy(checkpoint: str | bytes, record_visuals: bool = False,
     return actor.eval()
 
 
+def _canonical_yaw(value) -> bool | str:
+    """``train.se3_canonical_yaw`` as ``SE3AugmentationConfig.canonical_yaw`` takes it (YAML gives a bool or a str)."""
+    return value if isinstance(value, str) else bool(value)
+
+
 def dataset_for_training(root: Path, train_cfg: DictConfig, seed: int, demos_per_task: int | None = None):
     """The training split: the first ``demos_per_task`` demos of every task (a folder may hold more, e.g. the
     probe's held-out demos), task-uniform batches, SE(3) augmentation as configured."""
     aug = None
     if train_cfg.se3_augmentation:
         aug = SE3AugmentationConfig(yaw_deg=float(train_cfg.get("se3_yaw_deg", SE3AugmentationConfig.yaw_deg)),
-                                    canonical_yaw=bool(train_cfg.get("se3_canonical_yaw", False)))
+                                    canonical_yaw=_canonical_yaw(train_cfg.get("se3_canonical_yaw", False)))
     return load_demos(root, batch_size=int(train_cfg.batch_size), task_uniform=bool(train_cfg.task_uniform),
                       se3_augmentation=aug, seed=seed,
                       keyframes_only=not bool(train_cfg.get("use_augmentation_frames", True)),

@@ -84,8 +84,10 @@ class SE3AugmentationConfig:
     # the tool axis, the one with tool x toward world +x), so a label's yaw never leaves (-90, 90) degrees. PerAct's
     # augmentation turns the label with the scene and leaves it uncanonical: an augmented row at yaw 95 degrees
     # looks like a real scene the expert labels at -85 (12.5% of rows under +-45 degrees for labels spread over the
-    # half circle). True: re-canonicalize the turned label, for the tasks whose every stored label is canonical.
-    canonical_yaw: bool = False
+    # half circle). True (or "task"): re-canonicalize the turned label, for the tasks whose every stored label is
+    # canonical. "open": also the rows observed with the hand open (nothing held, so the two grasps are one) of the
+    # tasks whose every such label is canonical: drag's, tap's and wine's approach rows (experiments CY-1).
+    canonical_yaw: bool | str = False
 
     def __post_init__(self):
         if not 0.0 <= self.yaw_deg <= 180.0:
@@ -93,6 +95,9 @@ class SE3AugmentationConfig:
                              f"got {self.yaw_deg}")
         if self.yaw_step_deg <= 0.0:
             raise ValueError(f"SE(3) augmentation yaw_step_deg must be > 0 degrees, got {self.yaw_step_deg}")
+        if self.canonical_yaw not in (False, True, "task", "open"):
+            raise ValueError("SE(3) augmentation canonical_yaw (train.se3_canonical_yaw) must be false, true / 'task' "
+                             f"or 'open', got {self.canonical_yaw!r}")
 
 
 class SE3Augmentation:
@@ -103,14 +108,16 @@ class SE3Augmentation:
     Labels (rotation bins) are recomputed from the perturbed pose; a sample is retried while the perturbed action
     leaves the bounds (after ``max_tries`` it is left unperturbed). ``canonical_task_ids``: the tasks whose turned
     action quaternion is flipped back to the canonical one of its symmetric pair (``SE3AugmentationConfig
-    .canonical_yaw``; the TCP pose, a measured state, is not flipped).
+    .canonical_yaw``; the TCP pose, a measured state, is not flipped); ``canonical_open_task_ids``: the tasks whose
+    rows observed with the hand open (proprio's gripper_open) are flipped so.
     """
 
     def __init__(self, config: SE3AugmentationConfig | None = None, generator: torch.Generator | None = None,
-                 canonical_task_ids: torch.Tensor | None = None):
+                 canonical_task_ids: torch.Tensor | None = None, canonical_open_task_ids: torch.Tensor | None = None):
         self.config = config or SE3AugmentationConfig()
         self.generator = generator
         self.canonical_task_ids = canonical_task_ids
+        self.canonical_open_task_ids = canonical_open_task_ids
 
     def perturbations(self, positions: np.ndarray) -> np.ndarray:
         """One 4x4 world transform per action position (batch ``[B, 3]`` -> ``[B, 4, 4]``)."""
@@ -150,8 +157,13 @@ class SE3Augmentation:
             return p2, q2
 
         p2, q2 = move_pose(batch[K.ACTION, K.POSITION].float(), batch[K.ACTION, K.QUATERNION])
+        task = batch[K.TASK_ID].reshape(-1)
+        canon = torch.zeros(B, dtype=torch.bool)
         if self.canonical_task_ids is not None:
-            canon = torch.isin(batch[K.TASK_ID].reshape(-1), self.canonical_task_ids)
+            canon |= torch.isin(task, self.canonical_task_ids)
+        if self.canonical_open_task_ids is not None:
+            canon |= torch.isin(task, self.canonical_open_task_ids) & hand_open(batch)
+        if bool(canon.any()):
             q2[canon] = torch.from_numpy(canonical_grasp(q2[canon])).float()
         batch[K.ACTION, K.POSITION] = p2
         batch[K.ACTION, K.QUATERNION] = q2
@@ -167,13 +179,23 @@ class SE3Augmentation:
         return batch
 
 
-def canonical_yaw_tasks(data: TensorDictBase, tol: float = 1e-4) -> torch.Tensor:
+def hand_open(data: TensorDictBase) -> torch.Tensor:
+    """``[N]`` bool: the row's observed gripper is open (proprio's first entry, PerAct's low-dim gripper_open)."""
+    return data[K.PROPRIO].reshape(-1, data[K.PROPRIO].shape[-1])[:, 0] > 0.5
+
+
+def canonical_yaw_tasks(data: TensorDictBase, tol: float = 1e-4, open_only: bool = False) -> torch.Tensor:
     """The task ids whose every row's action quaternion is canonical (tool x toward world +x, within ``tol``): the
     tasks an expert labelled with ``canonical_grasp``. A task with rows on the other side is left out: tap's turn
     keyframes leave the half circle (measured: tool x down to -0.25 of world x), and flipping one would turn the
-    lever the other way; the drawer's grasp is left uncanonical by construction (``symmetric=False``)."""
+    lever the other way; the drawer's grasp is left uncanonical by construction (``symmetric=False``).
+    ``open_only``: judged on the rows observed with the hand open only (before a grasp the two grasps pi apart are
+    one; once something is held, the turn that follows depends on which was taken)."""
     ids = data[K.TASK_ID].reshape(-1)
     bad = torch.from_numpy(tool_x_world_x(data[K.ACTION, K.QUATERNION].reshape(-1, 4)) < -tol)
+    if open_only:
+        rows = hand_open(data)
+        ids, bad = ids[rows], bad[rows]
     return torch.tensor(sorted(set(ids.tolist()) - set(ids[bad].tolist())), dtype=ids.dtype)
 
 
@@ -315,7 +337,9 @@ def load_demos(root: str | os.PathLike, *, batch_size: int | None = None, task_u
     if se3_augmentation:
         cfg = se3_augmentation if isinstance(se3_augmentation, SE3AugmentationConfig) else None
         canonical = canonical_yaw_tasks(data) if cfg is not None and cfg.canonical_yaw else None
-        augmentation = SE3Augmentation(cfg, generator, canonical)
+        canonical_open = canonical_yaw_tasks(data, open_only=True) if cfg is not None and cfg.canonical_yaw == "open" \
+            else None
+        augmentation = SE3Augmentation(cfg, generator, canonical, canonical_open)
     # every sample carries its instruction text, so a batch is a complete policy/loss input
     buffer = TensorDictReplayBuffer(storage=TensorStorage(data), sampler=sampler, batch_size=batch_size,
                                     transform=_Chain(InstructionText(instructions), augmentation),

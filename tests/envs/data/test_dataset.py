@@ -351,6 +351,59 @@ def test_se3_canonical_yaw_flips_turned_labels_back_to_the_experts_convention(da
     assert canonical_yaw_tasks(rows).tolist() == [0]
 
 
+def test_se3_canonical_yaw_open_flips_the_open_hand_rows_of_a_task_whose_held_rows_turn():
+    """canonical_yaw='open': a task whose held-object rows leave the half circle (drag, tap) is out of the whole-task
+    set, but its rows observed with the hand open (before the grasp) are flipped back to the canonical grasp; a
+    held row is turned with the scene and never flipped (the turn that follows depends on the grasp taken)."""
+    from nsactor.envs.data import SE3AugmentationConfig
+    from nsactor.envs.data.sampling import SE3Augmentation, canonical_yaw_tasks
+    from nsactor.envs.geometry import quat_angle_deg, tool_x_world_x
+
+    down = [0.0, 1.0, 0.0, 0.0]  # top-down, tool x along world +x: canonical
+    turned = [0.0, 0.0, 1.0, 0.0]  # top-down, tool x along world -x: the other grasp of the pair
+    B = 4
+    rows = TensorDict({
+        K.TASK_ID: torch.tensor([[0], [0], [1], [1]]),
+        K.PROPRIO: torch.tensor([[1.0, 0.04, 0.04, -1.0], [0.0, 0.0, 0.0, 0.0], [1.0, 0.04, 0.04, -1.0],
+                                 [1.0, 0.04, 0.04, 0.0]]),
+        K.ACTION: TensorDict({K.POSITION: torch.full((B, 3), 0.2), K.QUATERNION: torch.tensor([down, turned, down,
+                                                                                                turned])},
+                             batch_size=[B]),
+        K.EE_POSE: torch.tensor([[0.2, 0.0, 1.0, *down]] * B),
+        K.CAMERAS: TensorDict({}, batch_size=[B]),
+    }, batch_size=[B])
+    # task 0: its open-hand label is canonical, its held one is not; task 1 has an open-hand row on the other side
+    assert canonical_yaw_tasks(rows).tolist() == []
+    assert canonical_yaw_tasks(rows, open_only=True).tolist() == [0]
+    ds_open = SE3Augmentation(SE3AugmentationConfig(canonical_yaw="open"), canonical_task_ids=torch.tensor([]),
+                              canonical_open_task_ids=torch.tensor([0]))
+    plain = SE3Augmentation(SE3AugmentationConfig())
+    c, s = np.cos(np.radians(120.0)), np.sin(np.radians(120.0))
+    T = np.tile(np.eye(4), (B, 1, 1))
+    T[:, :3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+    q_plain = plain.apply(rows.clone(), T)[K.ACTION, K.QUATERNION]
+    q_open = ds_open.apply(rows.clone(), T)[K.ACTION, K.QUATERNION]
+    angle = quat_angle_deg(q_plain.numpy(), q_open.numpy())
+    assert tool_x_world_x(q_plain[:1]) < 0 and tool_x_world_x(q_open[:1]) >= -1e-4  # the open row: flipped back
+    assert abs(angle[0] - 180.0) < 1e-2
+    assert np.all(angle[1:] < 1e-3)  # the held row of task 0 and both rows of task 1: turned with the scene only
+    with pytest.raises(ValueError, match="canonical_yaw.*'held'"):
+        SE3AugmentationConfig(canonical_yaw="held")
+
+
+def test_training_dataset_takes_the_canonical_yaw_scope_from_the_train_config(dataset):
+    """train.se3_canonical_yaw reaches the augmentation as YAML gives it: false, true (whole tasks) or 'open'."""
+    from nsactor.agents.training import dataset_for_training
+    from omegaconf import OmegaConf
+
+    base = {"batch_size": 4, "task_uniform": True, "se3_augmentation": True, "use_augmentation_frames": False}
+    aug = {v: dataset_for_training(dataset, OmegaConf.create({**base, "se3_canonical_yaw": v}), seed=0).augmentation
+           for v in (False, True, "open")}
+    assert aug[False].canonical_task_ids is None and aug[False].canonical_open_task_ids is None
+    assert aug[True].canonical_task_ids is not None and aug[True].canonical_open_task_ids is None
+    assert aug["open"].config.canonical_yaw == "open" and aug["open"].canonical_open_task_ids is not None
+
+
 def test_se3_yaw_range_is_the_configured_one_and_bad_ranges_are_refused():
     """yaw_deg bounds the augmentation's yaw (180: the whole circle, as probed for the full-circle tasks); a range
     outside [0, 180] degrees or a non-positive step is refused with the value named."""
