@@ -11,7 +11,7 @@ import torch
 from nsactor.envs import keys as K
 from nsactor.envs.data import DatasetError, load_demos
 from nsactor.envs.data.plan import PlanTolerance, on_plan, reference_states, same_objects, world_state
-from nsactor.envs.geometry import quat_to_euler_xyz_deg
+from nsactor.envs.geometry import quat_angle_deg, quat_multiply, quat_to_euler_xyz_deg
 from nsactor.envs.keys import EPISODE_ID, INSTRUCTION_ID
 from tensordict import TensorDict
 
@@ -132,6 +132,15 @@ def _rot_err(a_q: torch.Tensor, b_q: torch.Tensor) -> float:
     return float(d.max())
 
 
+def grasp_rot_err(a_q: torch.Tensor, b_q: torch.Tensor) -> float:
+    """Degrees between two TCP orientations up to the parallel-jaw symmetry: the geodesic angle to ``b_q`` or to
+    ``b_q`` turned pi about the tool axis, whichever is smaller. A label at yaw 88 and a prediction at -88 are 4
+    degrees apart as grasps (176 as Euler angles): the canonical grasp's fold at +-90 degrees puts them there."""
+    a, b = a_q.double().numpy(), b_q.double().numpy()
+    flipped = quat_multiply(b, np.array([0.0, 0.0, 0.0, 1.0]))
+    return float(min(quat_angle_deg(a, b), quat_angle_deg(a, flipped)))
+
+
 def _cm_xyz(d_m: torch.Tensor) -> list[float]:
     return [round(100.0 * float(v), 2) for v in d_m]
 
@@ -205,6 +214,9 @@ def diagnose_episode(policy, env, ds, ep, max_keyframes: int, other_instructions
                 "trans_err_closed_xyz_cm": _cm_xyz(act[K.POSITION] - label[K.POSITION]),
                 "rot_err_recorded_deg": _rot_err(rec_act[K.QUATERNION], label[K.QUATERNION]),
                 "rot_err_closed_deg": _rot_err(act[K.QUATERNION], label[K.QUATERNION]),
+                # the same up to the gripper's symmetry: a grasp on the other side of the canonical fold is not a miss
+                "grasp_rot_err_recorded_deg": grasp_rot_err(rec_act[K.QUATERNION], label[K.QUATERNION]),
+                "grasp_rot_err_closed_deg": grasp_rot_err(act[K.QUATERNION], label[K.QUATERNION]),
                 "gripper_closed_ok": bool(int(act[K.GRIPPER_OPEN]) == int(label[K.GRIPPER_OPEN])),
                 "collision_closed_ok": bool(int(act[K.IGNORE_COLLISIONS]) == int(label[K.IGNORE_COLLISIONS])),
             }
@@ -239,6 +251,8 @@ def summarize(episodes: list[dict]) -> dict:
                                  sorted({e["off_plan_because"] for e in eps if e["off_plan_because"]})},
             "trans_err_recorded_cm": mean("trans_err_recorded_cm"), "trans_err_closed_cm": mean("trans_err_closed_cm"),
             "rot_err_recorded_deg": mean("rot_err_recorded_deg"), "rot_err_closed_deg": mean("rot_err_closed_deg"),
+            "grasp_rot_err_recorded_deg": mean("grasp_rot_err_recorded_deg"),
+            "grasp_rot_err_closed_deg": mean("grasp_rot_err_closed_deg"),
             # the recorded observations under another instruction of the task (the dataset's): mean move of the
             # translation, and the fraction of (keyframe, instruction) pairs where it moved less than 1 cm
             **swap_summary([s for s in paired if "instruction_swap_cm" in s]),

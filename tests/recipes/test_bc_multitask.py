@@ -261,6 +261,25 @@ def _diagnose_recipe():
     return diagnostics
 
 
+def test_diagnose_grasp_rotation_error_forgives_the_parallel_jaw_flip_only():
+    """A prediction on the other side of the canonical fold (yaw -88 for a label at 88, both top-down) is 176 degrees
+    off as Euler angles but 4 degrees as a grasp; a real yaw miss or a tilt of the approach axis is not forgiven."""
+    from nsactor.envs.geometry import quat_multiply
+
+    mod = _diagnose_recipe()
+
+    def top_down(yaw_deg, tilt_deg=0.0):
+        y, t = np.radians(yaw_deg) / 2, np.radians(tilt_deg) / 2
+        q = quat_multiply(np.array([np.cos(y), 0.0, 0.0, np.sin(y)]), np.array([0.0, 1.0, 0.0, 0.0]))
+        return torch.from_numpy(quat_multiply(q, np.array([np.cos(t), np.sin(t), 0.0, 0.0])))
+
+    label = top_down(88.0)
+    assert abs(mod._rot_err(top_down(-88.0), label) - 176.0) < 0.5
+    assert abs(mod.grasp_rot_err(top_down(-88.0), label) - 4.0) < 0.1
+    assert abs(mod.grasp_rot_err(top_down(58.0), label) - 30.0) < 0.1
+    assert abs(mod.grasp_rot_err(top_down(88.0, tilt_deg=25.0), label) - 25.0) < 0.1
+
+
 def test_diagnose_uses_only_the_demos_the_run_trained_on():
     """A folder may hold more demos than the run trained on (a 20-demo run's folder reused by a 10-demo run): the
     diagnosis, and the instructions it swaps in, come from the first ``demos_per_task`` expert demos only."""
