@@ -72,7 +72,7 @@ train:                        # -> the training loop
                               # and slide: no held-out gain (experiments section 14)
   se3_canonical_yaw: true     # true: an augmented label turned past +-90 deg of yaw flips to the
                               # expert's canonical parallel-jaw grasp, for tasks whose labels all are (sampling.py;
-                              # H14-C)
+                              # H14-C); open: also the open-hand rows of the other tasks (CY-1, not kept)
   use_augmentation_frames: false  # PerAct demo-augmentation rows off: closed loop never sees them (experiments M1)
   checkpoint_every: 500
   log_every: 25
