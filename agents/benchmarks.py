@@ -85,8 +85,8 @@ def cpu_variant(predictor: str, overrides=None) -> NSactorConfig:
 
 def _train_step_of(model_cfg: NSactorConfig, enc, teacher, batch, wrap=None):
     """``(actor, loss, step)``: per ``step()`` call, the recipes' own training step on ``batch``
-    (:func:`nsactor.agents.training.train_step`: loss forward, the divergence check, backward, LAMB step), on
-    ``wrap(loss)`` when given (e.g. ``torch.compile``)."""
+    (:func:`nsactor.agents.training.train_step`: loss forward, the divergence check, backward, LAMB step); with
+    ``wrap`` (e.g. ``torch.compile``), ``loss`` is ``wrap(loss)`` and the step runs it."""
     a = make_actor(model_cfg, enc)
     lo = make_loss(a, teacher)
     o = make_optimizer(lo)
@@ -96,7 +96,7 @@ def _train_step_of(model_cfg: NSactorConfig, enc, teacher, batch, wrap=None):
     def step():
         train_step(run, o, batch, lr)
 
-    return a, lo, step
+    return a, run, step
 
 
 def step_time_ratio(batch_size: int = 8, rounds: int = 6, calls: int = 4, seed: int = 0) -> dict:
@@ -195,15 +195,12 @@ def compile_suite(cfg, seed: int = 0) -> dict:
     model_cfg = cpu_variant("var", cfg.get("overrides"))
     torch.manual_seed(seed)
     _, eager_loss, eager_step = _train_step_of(model_cfg, enc, teacher, batch)
-    wrapped = {}
 
     def compile_loss(loss):  # the same initial weights as the eager loss
         loss.load_state_dict(eager_loss.state_dict())
-        wrapped["loss"] = torch.compile(loss, mode=cfg.get("mode") or None)
-        return wrapped["loss"]
+        return torch.compile(loss, mode=cfg.get("mode") or None)
 
-    _, _, compiled_step = _train_step_of(model_cfg, enc, teacher, batch, wrap=compile_loss)
-    compiled = wrapped["loss"]
+    _, compiled, compiled_step = _train_step_of(model_cfg, enc, teacher, batch, wrap=compile_loss)
     with torch.no_grad():  # agreement of the first step's losses (the same weights, the same batch and draws)
         torch.manual_seed(seed)
         eager_first = eager_loss(batch.clone())

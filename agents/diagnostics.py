@@ -11,7 +11,7 @@ import torch
 from nsactor.envs import keys as K
 from nsactor.envs.data import DatasetError, load_demos
 from nsactor.envs.data.plan import PlanTolerance, on_plan, reference_states, same_objects, world_state
-from nsactor.envs.geometry import quat_angle_deg, quat_multiply, quat_to_euler_xyz_deg
+from nsactor.envs.geometry import grasp_twin, quat_angle_deg, quat_to_euler_xyz_deg
 from nsactor.envs.keys import EPISODE_ID, INSTRUCTION_ID
 from tensordict import TensorDict
 
@@ -137,8 +137,7 @@ def grasp_rot_err(a_q: torch.Tensor, b_q: torch.Tensor) -> float:
     ``b_q`` turned pi about the tool axis, whichever is smaller. A label at yaw 88 and a prediction at -88 are 4
     degrees apart as grasps (176 as Euler angles): the canonical grasp's fold at +-90 degrees puts them there."""
     a, b = a_q.double().numpy(), b_q.double().numpy()
-    flipped = quat_multiply(b, np.array([0.0, 0.0, 0.0, 1.0]))
-    return float(min(quat_angle_deg(a, b), quat_angle_deg(a, flipped)))
+    return float(min(quat_angle_deg(a, b), quat_angle_deg(a, grasp_twin(b))))
 
 
 def _cm_xyz(d_m: torch.Tensor) -> list[float]:

@@ -82,8 +82,12 @@ def canonical_grasp(q_wxyz) -> np.ndarray:
     orientation. Experts use it so that the wrist never turns half a circle for a symmetric grasp (and the
     rotation labels stay in one half of the yaw range); the SE(3) augmentation uses it to keep turned labels so."""
     q = _np(q_wxyz)
-    flipped = quat_multiply(q, np.array([0.0, 0.0, 0.0, 1.0]))  # pi about tool z
-    return normalize_quaternion(np.where(tool_x_world_x(q)[..., None] < 0.0, flipped, q))
+    return normalize_quaternion(np.where(tool_x_world_x(q)[..., None] < 0.0, grasp_twin(q), q))
+
+
+def grasp_twin(q_wxyz) -> np.ndarray:
+    """The other parallel-jaw orientation of the same grasp: ``q`` turned pi about its tool z axis."""
+    return quat_multiply(_np(q_wxyz), np.array([0.0, 0.0, 0.0, 1.0]))
 
 
 def quat_angle_deg(a_wxyz, b_wxyz) -> np.ndarray:
