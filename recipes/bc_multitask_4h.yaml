@@ -12,6 +12,8 @@ demos_per_task: 50            # the seed's and the paper's demos per task (the h
 train:
   steps: 100000               # more than 4 hours hold at ~210 ms per step: the clock ends the run and the schedule
   minutes: 240                # the training clock (evaluations and DAgger rounds do not count)
+  lr: 2.5e-3                  # half the hour's 5e-3: over a 4-hour cosine that rate stayed high, the loss stalled at
+                              # ~7 and the rotation and gripper losses diverged at 14-19k steps (experiments 4H-1)
   eval_every: 0               # the curve's evaluations replace the 5-episode ones
   eval_minutes: [60, 120]     # the 240-minute point is the final evaluation
 

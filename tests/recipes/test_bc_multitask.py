@@ -251,7 +251,7 @@ def test_the_four_hour_config_is_the_default_with_the_seeds_protocol():
         four, hour = compose("bc_multitask_4h"), compose("bc_multitask")
     assert four.demos_per_task == 50 and four.train.minutes == 240 and list(four.train.eval_minutes) == [60, 120]
     assert list(four.eval.curve_seeds) == [1000, 2000] and four.eval.episodes_per_task == 25
-    assert four.model == hour.model and four.train.lr == hour.train.lr and four.data == hour.data
+    assert four.model == hour.model and four.train.lr == hour.train.lr / 2 and four.data == hour.data
 
 
 def _diagnose_recipe():
