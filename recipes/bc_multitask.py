@@ -125,6 +125,9 @@ def eval_minutes(cfg: DictConfig) -> list[float]:
     marks = [float(m) for m in (cfg.train.get("eval_minutes") or [])]
     if any(m <= 0 for m in marks):
         raise ValueError(f"train.eval_minutes must be positive training-clock minutes, got {marks}")
+    if marks and int(cfg.eval.episodes_per_task) <= 0:  # a curve point is a full evaluation: it needs episodes
+        raise ValueError(f"train.eval_minutes {marks} needs eval.episodes_per_task > 0, got "
+                         f"{cfg.eval.episodes_per_task}")
     return sorted(marks)
 
 

@@ -99,7 +99,7 @@ def dataset_spec_of(cfg: CollectionConfig) -> DatasetSpec:
     return DatasetSpec(tuple(cfg.cameras), cfg.image_size, cfg.nerf_views, cfg.nerf_image_size, True)
 
 
-def _rows_for_step(obs: TensorDict, action: TensorDict, nxt: TensorDict | None, spec: DatasetSpec) -> list[TensorDict]:
+def rows_for_step(obs: TensorDict, action: TensorDict, nxt: TensorDict | None, spec: DatasetSpec) -> list[TensorDict]:
     """Dataset rows of one env step: the observation with its label ``action``, plus demo-augmentation rows (the
     dense frames in ``nxt``, if any)."""
     q = action[K.QUATERNION].double().numpy()
@@ -142,10 +142,11 @@ def _rows_for_step(obs: TensorDict, action: TensorDict, nxt: TensorDict | None, 
     return rows
 
 
-_STRINGS = (K.INSTRUCTION, K.TASK, ("next", K.INSTRUCTION), ("next", K.TASK), "env_index", ("next", "env_index"))
+# the leaves of a step that rows do not store (instruction and task strings, the env's index)
+STRING_KEYS = (K.INSTRUCTION, K.TASK, ("next", K.INSTRUCTION), ("next", K.TASK), "env_index", ("next", "env_index"))
 
 
-def _stored(rows: list[TensorDict], spec: DatasetSpec) -> TensorDict:
+def stored_rows(rows: list[TensorDict], spec: DatasetSpec) -> TensorDict:
     """Rows stacked at their stored dtypes (depth float16, semantics int16): workers convert, ship about half the
     bytes, and the driver only writes them."""
     stored = torch.stack(rows)
@@ -155,7 +156,8 @@ def _stored(rows: list[TensorDict], spec: DatasetSpec) -> TensorDict:
     return stored
 
 
-def _reset(env: MultiTaskEnv, task: str, seed: int, variation_offset: int = 0) -> TensorDict:
+def reset_task(env: MultiTaskEnv, task: str, seed: int, variation_offset: int = 0) -> TensorDict:
+    """Reset ``env`` to ``task``'s scene of ``seed`` (its variation moved by ``variation_offset``)."""
     return env.reset(TensorDict({K.TASK_ID: torch.tensor([task_id(task)]), K.EPISODE_SEED: torch.tensor([seed]),
                                  K.VARIATION_OFFSET: torch.tensor([variation_offset])}, batch_size=[]))
 
@@ -175,9 +177,9 @@ def record_demo(env: MultiTaskEnv, policy, task: str, index: int, seed: int, spe
         tol = PlanTolerance()
         eligible = perturbable(reference_states(env.task_env(task), seed, offset), tol)
         rng = np.random.default_rng([seed, 0xDA27] + ([offset] if offset else []))  # unpaired demos: as before
-    td = _reset(env, task, seed, offset)
+    td = reset_task(env, task, seed, offset)
     instruction = str(td.get_non_tensor(K.INSTRUCTION))
-    obs = td.exclude(*_STRINGS)
+    obs = td.exclude(*STRING_KEYS)
     rows: list[TensorDict] = []
     k = 0
     while True:
@@ -187,12 +189,12 @@ def record_demo(env: MultiTaskEnv, policy, task: str, index: int, seed: int, spe
             pos, quat = perturb.apply(clean[K.POSITION].numpy(), clean[K.QUATERNION].numpy(), rng)
             obs[K.ACTION, K.POSITION] = torch.as_tensor(pos, dtype=torch.float32)
             obs[K.ACTION, K.QUATERNION] = torch.as_tensor(quat, dtype=torch.float32)
-        out = env.step(obs).exclude(*_STRINGS)
+        out = env.step(obs).exclude(*STRING_KEYS)
         nxt = out["next"]
-        rows += _rows_for_step(out, clean, nxt, spec)
+        rows += rows_for_step(out, clean, nxt, spec)
         k += 1
         if bool(nxt[K.DONE]) or not bool(nxt[K.EXPERT, K.EXPERT_VALID]):
-            return _stored(rows, spec), bool(nxt[K.SUCCESS]), int(out[K.VARIATION]), instruction
+            return stored_rows(rows, spec), bool(nxt[K.SUCCESS]), int(out[K.VARIATION]), instruction
         obs = step_mdp(out)
 
 
@@ -358,7 +360,9 @@ class CollectionRun:
         return self.stats
 
 
-def _collect(cfg: CollectionConfig, policy_factory, episode_fn) -> dict:
+def run_collection(cfg: CollectionConfig, policy_factory, episode_fn) -> dict:
+    """The rollouts that ``cfg.out`` still lacks, each ``episode_fn`` under a ``policy_factory`` policy on a worker
+    (demos and labelled policy rollouts share this); returns the collection's stats."""
     if cfg.demos_per_task < 0 or cfg.workers < 1:
         raise ValueError(f"demos_per_task must be >= 0 and workers >= 1, got {cfg.demos_per_task}, {cfg.workers}")
     engine = EngineConfig(engine=cfg.engine, workers=cfg.workers, ray_address=cfg.ray_address, progress=cfg.progress)
@@ -374,7 +378,7 @@ def _collect(cfg: CollectionConfig, policy_factory, episode_fn) -> dict:
 def collect_demos(cfg: CollectionConfig) -> dict:
     """Collect (or complete) ``demos_per_task`` expert demos per task into ``cfg.out`` (DART noise with
     ``cfg.perturb``); returns the run stats."""
-    return _collect(cfg, ExpertPolicy, functools.partial(record_demo, perturb=cfg.perturb,
+    return run_collection(cfg, ExpertPolicy, functools.partial(record_demo, perturb=cfg.perturb,
                                                          variations_per_scene=cfg.variations_per_scene))
 
 

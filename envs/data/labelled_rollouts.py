@@ -16,7 +16,7 @@ from tensordict import TensorDict
 from .. import keys as K
 from ..env import keyframe_action
 from ..multitask import MultiTaskEnv
-from .collection import _STRINGS, CollectionConfig, _collect, _reset, _rows_for_step, _stored
+from .collection import STRING_KEYS, CollectionConfig, reset_task, rows_for_step, run_collection, stored_rows
 from .perturbation import PerturbConfig
 from .plan import PlanTolerance, advance, on_plan, reference_states, world_state
 from .storage import DatasetSpec
@@ -45,7 +45,7 @@ def record_labelled_rollout(env: MultiTaskEnv, policy, task: str, index: int, se
     e = env.task_env(task)
     refs = reference_states(e, seed)
     plan = list(e.expert_plan)
-    td = _reset(env, task, seed)
+    td = reset_task(env, task, seed)
     instruction = str(td.get_non_tensor(K.INSTRUCTION))
     rows: list[TensorDict] = []
     observed, success, repeats, on, relabelled = 0, False, {}, 0, 0
@@ -64,7 +64,7 @@ def record_labelled_rollout(env: MultiTaskEnv, policy, task: str, index: int, se
         if kf is None:
             break  # off plan and no replanned move: seen, not stored
         label = TensorDict(keyframe_action(kf), batch_size=[])
-        rows += _rows_for_step(td.exclude(*_STRINGS), label, None, spec)
+        rows += rows_for_step(td.exclude(*STRING_KEYS), label, None, spec)
         if i is None:
             relabelled += 1
         else:
@@ -83,7 +83,7 @@ def record_labelled_rollout(env: MultiTaskEnv, policy, task: str, index: int, se
                 repeats[i] = repeats.get(i, 0) + 1
         td = nxt  # the next observation, instruction included (step_mdp drops non-tensor keys)
     info = {"observed": observed, "on_plan": on, "replanned": relabelled}
-    stored = _stored(rows, spec) if rows else None
+    stored = stored_rows(rows, spec) if rows else None
     return stored, success, int(td[K.VARIATION]), instruction, info
 
 
@@ -97,7 +97,7 @@ def collect_labelled_rollouts(cfg: CollectionConfig, policy_factory,
     killed run resumes). Returns the run stats, with ``on_plan_fraction`` (states stored with the plan's label /
     states seen) and ``replanned`` (rows relabelled)."""
     cfg = replace(cfg, source="dagger", keep_all=True, perturb=PerturbConfig(), variations_per_scene=1)
-    stats = _collect(cfg, policy_factory, functools.partial(record_labelled_rollout, tolerance=tolerance,
+    stats = run_collection(cfg, policy_factory, functools.partial(record_labelled_rollout, tolerance=tolerance,
                                                             max_keyframes=cfg.max_keyframes, replan=replan,
                                                             replan_limit=replan_limit))
     stats["on_plan_fraction"] = stats["on_plan"] / max(stats["observed"], 1)

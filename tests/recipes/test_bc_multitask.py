@@ -244,6 +244,13 @@ def test_a_negative_curve_minute_is_refused_in_one_line(tmp_path):
         "error: train.eval_minutes must be positive training-clock minutes, got [-1.0]"]
 
 
+def test_a_curve_without_evaluation_episodes_is_refused_in_one_line(tmp_path):
+    proc = subprocess.run([sys.executable, "recipes/bc_multitask.py", f"out={tmp_path}", "train.eval_minutes=[60]",
+                           "eval.episodes_per_task=0"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1 and proc.stderr.strip().splitlines() == [
+        "error: train.eval_minutes [60.0] needs eval.episodes_per_task > 0, got 0"]
+
+
 def test_the_four_hour_config_is_the_default_with_the_seeds_protocol():
     from hydra import compose, initialize_config_dir
 
