@@ -8,11 +8,15 @@ and ``compare.json``.
     python recipes/compare.py seeds=[0,1,2] budget=both time_ratio=runs  # the ratio of the equal-steps runs' own
                                                                #   step times (runs made side by side)
     python recipes/compare.py seeds=[0,1,2] run_missing=false  # report the runs finished so far, train nothing
+    python recipes/compare.py seeds=[0,1,2] eval_seeds=[1000,2000]  # every final checkpoint on two evaluation
+                                                               #   seeds: the evaluation's own noise halved
 
 Each run is ``recipes/bc_multitask.py`` in ``out/<method>_seed<k>`` (equal steps) or ``out/<method>_time_seed<k>``
 (equal time), resumable: a finished run is reused, a killed one continues, so a comparison can span sessions. The
 runs go in pairs (every method of seed k, then seed k+1), so a partial comparison is already paired. The demos are
-shared (same ``data`` settings and demo seed), and every run is evaluated on the same seeded episodes.
+shared (same ``data`` settings and demo seed), and every run is evaluated on the same seeded episodes: its own final
+evaluation on the first of ``eval_seeds`` (``eval.seed``), ``recipes/evaluate.py`` on the others into
+``<run>/eval_seed<S>/``; the tables average the evaluation seeds and the paired difference pools their episodes.
 """
 
 from __future__ import annotations
@@ -127,17 +131,70 @@ def train_missing(cfg: DictConfig, out: Path, budget: str, steps: dict[str, int]
             subprocess.run(cmd, check=True)
 
 
-def collect(cfg: DictConfig, out: Path, budget: str) -> tuple[list[dict], dict[str, dict[int, list[dict]]], dict]:
-    """The finished runs, per method and seed their evaluation episodes, and per method and seed their training
-    fit (``agents.comparison.training_fit``, by the runs' method names)."""
-    runs, episodes, fits = [], {m: {} for m in cfg.methods}, {}
+def eval_seeds(cfg: DictConfig, bc: DictConfig) -> list[int]:
+    """The evaluation seeds of every run: the first is the runs' own ``eval.seed``, the others are evaluated after."""
+    seeds = [int(s) for s in (cfg.get("eval_seeds") or [bc.eval.seed])]
+    if seeds[0] != int(bc.eval.seed) or len(set(seeds)) != len(seeds):
+        raise ValueError(f"eval_seeds must be distinct and start with the runs' eval.seed {int(bc.eval.seed)}, got "
+                         f"{seeds}")
+    return seeds
+
+
+def evaluate_missing(cfg: DictConfig, out: Path, budget: str, bc: DictConfig) -> None:
+    """Every finished run's final checkpoint on the evaluation seeds after the first, as the run's own final
+    evaluation ran (its tasks, episodes, cameras and image size), into ``<run>/eval_seed<S>/eval.json``."""
+    tasks = bc.tasks if isinstance(bc.tasks, str) else "[" + ",".join(bc.tasks) + "]"
     for seed in cfg.seeds:
         for method in cfg.methods:
             d = run_dir(out, method, int(seed), budget, cfg.methods[0])
+            for s in eval_seeds(cfg, bc)[1:]:
+                target = d / f"eval_seed{s}"
+                if not (d / "run.json").exists() or (target / "eval.json").exists() or not cfg.run_missing:
+                    continue
+                cmd = [sys.executable, str(HERE / "evaluate.py"), f"checkpoint={d / 'checkpoints' / 'final.pt'}",
+                       f"tasks={tasks}", f"episodes_per_task={int(bc.eval.episodes_per_task)}", f"seed={s}",
+                       f"out={target}", f"workers={int(bc.eval.workers)}",
+                       f"max_keyframes={int(bc.eval.max_keyframes)}", "cameras=[" + ",".join(bc.data.cameras) + "]",
+                       f"image_size={int(bc.data.image_size)}", f"progress={str(bool(bc.progress)).lower()}"]
+                print("evaluating:", " ".join(cmd[1:]), flush=True)
+                subprocess.run(cmd, check=True)
+
+
+def with_eval_seeds(run: dict, d: Path, seeds: list[int]) -> tuple[dict, list[dict]]:
+    """``run`` with ``final`` the per-task success averaged over the evaluation seeds it has (its own and those
+    in ``eval_seed<S>/``), and the episodes of all of them (a scene seed keys each, so they pool without clashing)."""
+    first = json.loads((d / "eval.json").read_text())
+    results = [(seeds[0], run["final"], first["episodes"])]
+    for s in seeds[1:]:
+        path = d / f"eval_seed{s}" / "eval.json"
+        if path.exists():
+            ev = json.loads(path.read_text())
+            results.append((s, {t: r["success_rate"] for t, r in ev["tasks"].items()}, ev["episodes"]))
+    final = {t: float(np.mean([r[1][t] for r in results])) for t in run["final"]}
+    return run | {"final": final, "eval_seeds": [r[0] for r in results]}, [e for r in results for e in r[2]]
+
+
+def collect(cfg: DictConfig, out: Path, budget: str, seeds: list[int] | None = None
+            ) -> tuple[list[dict], dict[str, dict[int, list[dict]]], dict]:
+    """The finished runs, per method and seed their evaluation episodes, and per method and seed their training
+    fit (``agents.comparison.training_fit``, by the runs' method names). With ``seeds`` (the evaluation seeds), a
+    training seed's runs use the evaluation seeds that all of its methods have, so that their episodes pair."""
+    runs, episodes, fits = [], {m: {} for m in cfg.methods}, {}
+    seeds = seeds or []
+    for seed in cfg.seeds:
+        dirs = [run_dir(out, m, int(seed), budget, cfg.methods[0]) for m in cfg.methods]
+        done = [d for d in dirs if (d / "run.json").exists()]
+        shared = seeds[:1] + [s for s in seeds[1:] if all((d / f"eval_seed{s}" / "eval.json").exists() for d in done)]
+        for method, d in zip(cfg.methods, dirs, strict=True):
             if not (d / "run.json").exists():
                 continue
-            runs.append(json.loads((d / "run.json").read_text()))
-            episodes[method][int(seed)] = json.loads((d / "eval.json").read_text())["episodes"]
+            run = json.loads((d / "run.json").read_text())
+            if shared:
+                run, eps = with_eval_seeds(run, d, shared)
+            else:
+                eps = json.loads((d / "eval.json").read_text())["episodes"]
+            runs.append(run)
+            episodes[method][int(seed)] = eps
             fit = training_fit(d, float(cfg.fit_last))
             if fit:  # keyed by the run's own method name, as the success tables are
                 fits.setdefault(runs[-1]["method"], {})[int(seed)] = fit
@@ -173,7 +230,7 @@ def main(cfg: DictConfig) -> None:
     out.mkdir(parents=True, exist_ok=True)
     bc = bc_config(list(cfg.overrides))
     report: dict = {"seeds": [int(s) for s in cfg.seeds], "methods": list(cfg.methods), "reference": cfg.methods[0],
-                    "overrides": list(cfg.overrides), "budget": cfg.budget}
+                    "overrides": list(cfg.overrides), "budget": cfg.budget, "eval_seeds": eval_seeds(cfg, bc)}
     budgets = ["steps", "time"] if cfg.budget == "both" else [cfg.budget]
     steps = {m: int(bc.train.steps) for m in cfg.methods}
     text = ""
@@ -186,7 +243,8 @@ def main(cfg: DictConfig) -> None:
             report["equal_time"] = {"time_ratio": ratio, "steps": steps}
             atomic_write_json(out / "compare.json", report)  # the ratio is kept before any equal-time run starts
         train_missing(cfg, out, budget, steps)
-        runs, episodes, fits = collect(cfg, out, budget)
+        evaluate_missing(cfg, out, budget, bc)
+        runs, episodes, fits = collect(cfg, out, budget, report["eval_seeds"])
         if not runs:
             print(f"no finished runs for budget={budget} in {out}")
             continue

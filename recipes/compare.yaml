@@ -3,6 +3,8 @@ methods: [var, none]      # model.predictor of each row: NSactor and the GNFacto
 seeds: [0]
 out: runs/compare
 overrides: []             # extra bc_multitask overrides applied to every run, e.g. ['train.steps=500']
+eval_seeds: [1000, 2000]  # every run's final checkpoint on these evaluation seeds (25 episodes per task each; the
+                          # first is bc_multitask's eval.seed); two halve the evaluation's own noise
 budget: steps             # steps: equal steps | time: equal wall time (the others get steps x time_ratio) | both
 time_ratio: null          # NSactor's step time / the ablation's; null: measured once in alternating rounds
                           # (agents.benchmarks.step_time_ratio) and kept in compare.json for resumed calls;

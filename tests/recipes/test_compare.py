@@ -108,3 +108,50 @@ def test_time_ratio_from_the_equal_steps_runs_own_step_times(tmp_path):
         compare.time_ratio(cfg, tmp_path, OmegaConf.create({}))
     with pytest.raises(ValueError, match="'fast'"):
         compare.time_ratio(OmegaConf.create({"time_ratio": "fast"}), tmp_path, OmegaConf.create({}))
+
+
+def _fake_eval(d: Path, eval_seed: int, wins: dict[str, list[bool]]):
+    (d / f"eval_seed{eval_seed}").mkdir()
+    episodes = [{"task": t, "index": i, "seed": eval_seed + 7 * i + len(t), "success": s, "keyframes": 3}
+                for t, ss in wins.items() for i, s in enumerate(ss)]
+    tasks = {t: {"success_rate": sum(ss) / len(ss)} for t, ss in wins.items()}
+    (d / f"eval_seed{eval_seed}" / "eval.json").write_text(json.dumps({"tasks": tasks, "episodes": episodes}))
+
+
+def test_further_evaluation_seeds_average_the_tables_and_pool_the_paired_episodes(tmp_path):
+    for seed in (0, 1):
+        _fake_run(tmp_path / f"var_seed{seed}", "var", seed, 10, {t: [True, True, False, False] for t in TASKS})
+        _fake_run(tmp_path / f"none_seed{seed}", "none", seed, 10, {t: [True, False, False, False] for t in TASKS})
+        _fake_eval(tmp_path / f"var_seed{seed}", 2000, {t: [True, True, True, True] for t in TASKS})
+    _fake_eval(tmp_path / "none_seed0", 2000, {t: [False, False, False, False] for t in TASKS})  # seed 1: not yet
+    _compare(f"out={tmp_path}", "seeds=[0,1]", "run_missing=false", "n_boot=200", "eval_seeds=[1000,2000]")
+    report = json.loads((tmp_path / "compare.json").read_text())
+    assert report["eval_seeds"] == [1000, 2000]
+    # training seed 0 pools both evaluation seeds: NSactor (0.5 + 1.0) / 2, the ablation (0.25 + 0) / 2
+    assert report["success"]["NSactor"]["0"] == {t: 0.75 for t in TASKS}
+    assert report["success"]["predictor=none"]["0"] == {t: 0.125 for t in TASKS}
+    # training seed 1: the ablation lacks seed 2000, so both methods stay on their own seed-1000 episodes
+    assert report["success"]["NSactor"]["1"] == {t: 0.5 for t in TASKS}
+    per_seed = report["equal_steps"]["difference"]["none"]["per_seed"]
+    assert per_seed == {"0": pytest.approx(0.625), "1": pytest.approx(0.25)}
+    assert report["equal_steps"]["difference"]["none"]["episodes"] == 2 * 8 + 2 * 4
+
+
+def test_further_evaluation_seeds_are_run_on_each_final_checkpoint_as_the_run_evaluated(tmp_path, monkeypatch):
+    spec = importlib.util.spec_from_file_location("compare_recipe", ROOT / "recipes" / "compare.py")
+    compare = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(compare)
+    launched = []
+    monkeypatch.setattr(compare.subprocess, "run", lambda cmd, check: launched.append(cmd[1:]))
+    cfg = OmegaConf.create({"seeds": [0], "methods": ["var", "none"], "run_missing": True,
+                            "eval_seeds": [1000, 2000, 3000]})
+    bc = compare.bc_config([])
+    _fake_run(tmp_path / "var_seed0", "var", 0, 10, {"turn_tap": [True]})
+    _fake_eval(tmp_path / "var_seed0", 3000, {"turn_tap": [True]})  # done: not evaluated again
+    compare.evaluate_missing(cfg, tmp_path, "steps", bc)  # the ablation's run is not finished: nothing for it
+    assert len(launched) == 1 and launched[0][0].endswith("evaluate.py")
+    assert launched[0][1:] == [f"checkpoint={tmp_path / 'var_seed0' / 'checkpoints' / 'final.pt'}", "tasks=train",
+                               "episodes_per_task=25", "seed=2000", f"out={tmp_path / 'var_seed0' / 'eval_seed2000'}",
+                               "workers=2", "max_keyframes=25", "cameras=[front]", "image_size=128", "progress=true"]
+    with pytest.raises(ValueError, match=r"start with the runs' eval.seed 1000, got \[2000, 1000\]"):
+        compare.eval_seeds(OmegaConf.create({"eval_seeds": [2000, 1000]}), bc)
