@@ -1,7 +1,7 @@
 # python recipes/bc_multitask.py --config-name bc_multitask_4h               (4 training hours on the 2 cores)
 # python recipes/bc_multitask.py --config-name bc_multitask_4h resume=true   (continue it after a kill)
-# The default with the seed's protocol: 50 demos per task, the training clock at 4 hours, full evaluations at
-# 1, 2 and 4 training hours on two evaluation seeds, success_vs_minutes.png and its table in results.md.
+# The default with the seed's protocol: 50 demos per task, half the rate, the training clock at 4 hours, full
+# evaluations at 1, 2 and 4 training hours on two evaluation seeds, success_vs_minutes.png and its table in results.md.
 defaults:
   - bc_multitask
   - _self_
