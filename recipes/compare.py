@@ -242,6 +242,7 @@ def main(cfg: DictConfig) -> None:
             steps = time_budget_steps(cfg, bc, ratio)
             report["equal_time"] = {"time_ratio": ratio, "steps": steps}
             atomic_write_json(out / "compare.json", report)  # the ratio is kept before any equal-time run starts
+        evaluate_missing(cfg, out, budget, bc)  # runs finished in an earlier call first, then the ones trained now
         train_missing(cfg, out, budget, steps)
         evaluate_missing(cfg, out, budget, bc)
         runs, episodes, fits = collect(cfg, out, budget, report["eval_seeds"])
