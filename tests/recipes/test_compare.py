@@ -25,6 +25,14 @@ def _fake_run(d: Path, predictor: str, seed: int, steps: int, wins: dict[str, li
     (d / "eval.json").write_text(json.dumps({"episodes": episodes}))
 
 
+def _compare_module():
+    """recipes/compare.py as a module (its functions, without a subprocess)."""
+    spec = importlib.util.spec_from_file_location("compare_recipe", ROOT / "recipes" / "compare.py")
+    compare = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(compare)
+    return compare
+
+
 def _compare(*args):
     proc = subprocess.run([sys.executable, "recipes/compare.py", *args], cwd=ROOT, capture_output=True, text=True,
                           timeout=120)
@@ -67,9 +75,7 @@ def test_equal_time_budget_gives_the_ablation_steps_times_the_ratio(tmp_path):
 
 
 def test_missing_runs_are_launched_in_pairs_with_the_time_budget_steps(tmp_path, monkeypatch):
-    spec = importlib.util.spec_from_file_location("compare_recipe", ROOT / "recipes" / "compare.py")
-    compare = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(compare)
+    compare = _compare_module()
     launched = []
     monkeypatch.setattr(compare.subprocess, "run", lambda cmd, check: launched.append(cmd[2:]))
     cfg = OmegaConf.create({"seeds": [0, 1], "methods": ["var", "none"], "overrides": ["train.steps=10"],
@@ -90,9 +96,7 @@ def test_missing_runs_are_launched_in_pairs_with_the_time_budget_steps(tmp_path,
 
 
 def test_time_ratio_from_the_equal_steps_runs_own_step_times(tmp_path):
-    spec = importlib.util.spec_from_file_location("compare_recipe", ROOT / "recipes" / "compare.py")
-    compare = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(compare)
+    compare = _compare_module()
     cfg = OmegaConf.create({"seeds": [0, 1], "methods": ["var", "none"], "time_ratio": "runs"})
     for method, seed, ms in (("var", 0, 300.0), ("var", 1, 260.0), ("none", 0, 200.0)):
         _fake_run(tmp_path / f"{method}_seed{seed}", method, seed, 10, {"turn_tap": [True]})
@@ -138,9 +142,7 @@ def test_further_evaluation_seeds_average_the_tables_and_pool_the_paired_episode
 
 
 def test_further_evaluation_seeds_are_run_on_each_final_checkpoint_as_the_run_evaluated(tmp_path, monkeypatch):
-    spec = importlib.util.spec_from_file_location("compare_recipe", ROOT / "recipes" / "compare.py")
-    compare = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(compare)
+    compare = _compare_module()
     launched = []
     monkeypatch.setattr(compare.subprocess, "run", lambda cmd, check: launched.append(cmd[1:]))
     cfg = OmegaConf.create({"seeds": [0], "methods": ["var", "none"], "run_missing": True,
