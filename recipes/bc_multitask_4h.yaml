@@ -7,7 +7,7 @@ defaults:
   - _self_
 
 out: runs/bc_multitask_4h
-demos_per_task: 50            # the seed's and the paper's demos per task (the hour-long default: 10)
+demos_per_task: 50            # the seed's and the paper's demos per task (the hour-long default: 20)
 
 train:
   steps: 100000               # more than 4 hours hold at ~210 ms per step: the clock ends the run and the schedule
