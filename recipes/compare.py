@@ -117,18 +117,22 @@ def time_budget_steps(cfg: DictConfig, bc: DictConfig, ratio: dict) -> dict[str,
     return {m: steps if m == cfg.methods[0] else int(round(steps * ratios.get(m, ratio["ratio"]))) for m in cfg.methods}
 
 
-def train_missing(cfg: DictConfig, out: Path, budget: str, steps: dict[str, int]) -> None:
+def train_missing(cfg: DictConfig, out: Path, budget: str, steps: dict[str, int],
+                  bc: DictConfig | None = None) -> None:
+    """Train every run of ``budget`` that has no ``run.json``; with ``bc``, each finished run (trained now or in an
+    earlier call) is evaluated on the further evaluation seeds at once, so a comparison split across calls keeps up."""
     for seed in cfg.seeds:
         for method in cfg.methods:
             d = run_dir(out, method, int(seed), budget, cfg.methods[0])
-            if (d / "run.json").exists() or not cfg.run_missing:
-                continue
-            cmd = [sys.executable, str(HERE / "bc_multitask.py"), *list(cfg.overrides), f"model.predictor={method}",
-                   f"seed={seed}", f"out={d}", "resume=true"]
-            if budget == "time" and method != cfg.methods[0]:  # the reference's run is its equal-steps one
-                cmd.append(f"train.steps={steps[method]}")
-            print("running:", " ".join(cmd[1:]), flush=True)
-            subprocess.run(cmd, check=True)
+            if not (d / "run.json").exists() and cfg.run_missing:
+                cmd = [sys.executable, str(HERE / "bc_multitask.py"), *list(cfg.overrides),
+                       f"model.predictor={method}", f"seed={seed}", f"out={d}", "resume=true"]
+                if budget == "time" and method != cfg.methods[0]:  # the reference's run is its equal-steps one
+                    cmd.append(f"train.steps={steps[method]}")
+                print("running:", " ".join(cmd[1:]), flush=True)
+                subprocess.run(cmd, check=True)
+            if bc is not None:
+                evaluate_run(cfg, d, bc)
 
 
 def eval_seeds(cfg: DictConfig, bc: DictConfig) -> list[int]:
@@ -140,24 +144,23 @@ def eval_seeds(cfg: DictConfig, bc: DictConfig) -> list[int]:
     return seeds
 
 
-def evaluate_missing(cfg: DictConfig, out: Path, budget: str, bc: DictConfig) -> None:
-    """Every finished run's final checkpoint on the evaluation seeds after the first, as the run's own final
+def evaluate_run(cfg: DictConfig, d: Path, bc: DictConfig) -> None:
+    """A finished run's final checkpoint on the evaluation seeds after the first it lacks, as the run's own final
     evaluation ran (its tasks, episodes, cameras and image size), into ``<run>/eval_seed<S>/eval.json``."""
+    if not (d / "run.json").exists() or not cfg.run_missing:
+        return
     tasks = bc.tasks if isinstance(bc.tasks, str) else "[" + ",".join(bc.tasks) + "]"
-    for seed in cfg.seeds:
-        for method in cfg.methods:
-            d = run_dir(out, method, int(seed), budget, cfg.methods[0])
-            for s in eval_seeds(cfg, bc)[1:]:
-                target = d / f"eval_seed{s}"
-                if not (d / "run.json").exists() or (target / "eval.json").exists() or not cfg.run_missing:
-                    continue
-                cmd = [sys.executable, str(HERE / "evaluate.py"), f"checkpoint={d / 'checkpoints' / 'final.pt'}",
-                       f"tasks={tasks}", f"episodes_per_task={int(bc.eval.episodes_per_task)}", f"seed={s}",
-                       f"out={target}", f"workers={int(bc.eval.workers)}",
-                       f"max_keyframes={int(bc.eval.max_keyframes)}", "cameras=[" + ",".join(bc.data.cameras) + "]",
-                       f"image_size={int(bc.data.image_size)}", f"progress={str(bool(bc.progress)).lower()}"]
-                print("evaluating:", " ".join(cmd[1:]), flush=True)
-                subprocess.run(cmd, check=True)
+    for s in eval_seeds(cfg, bc)[1:]:
+        target = d / f"eval_seed{s}"
+        if (target / "eval.json").exists():
+            continue
+        cmd = [sys.executable, str(HERE / "evaluate.py"), f"checkpoint={d / 'checkpoints' / 'final.pt'}",
+               f"tasks={tasks}", f"episodes_per_task={int(bc.eval.episodes_per_task)}", f"seed={s}",
+               f"out={target}", f"workers={int(bc.eval.workers)}",
+               f"max_keyframes={int(bc.eval.max_keyframes)}", "cameras=[" + ",".join(bc.data.cameras) + "]",
+               f"image_size={int(bc.data.image_size)}", f"progress={str(bool(bc.progress)).lower()}"]
+        print("evaluating:", " ".join(cmd[1:]), flush=True)
+        subprocess.run(cmd, check=True)
 
 
 def with_eval_seeds(run: dict, d: Path, seeds: list[int]) -> tuple[dict, list[dict]]:
@@ -242,9 +245,7 @@ def main(cfg: DictConfig) -> None:
             steps = time_budget_steps(cfg, bc, ratio)
             report["equal_time"] = {"time_ratio": ratio, "steps": steps}
             atomic_write_json(out / "compare.json", report)  # the ratio is kept before any equal-time run starts
-        evaluate_missing(cfg, out, budget, bc)  # runs finished in an earlier call first, then the ones trained now
-        train_missing(cfg, out, budget, steps)
-        evaluate_missing(cfg, out, budget, bc)
+        train_missing(cfg, out, budget, steps, bc)  # each run evaluated on the further seeds as it ends
         runs, episodes, fits = collect(cfg, out, budget, report["eval_seeds"])
         if not runs:
             print(f"no finished runs for budget={budget} in {out}")

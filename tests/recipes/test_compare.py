@@ -150,7 +150,8 @@ def test_further_evaluation_seeds_are_run_on_each_final_checkpoint_as_the_run_ev
     bc = compare.bc_config([])
     _fake_run(tmp_path / "var_seed0", "var", 0, 10, {"turn_tap": [True]})
     _fake_eval(tmp_path / "var_seed0", 3000, {"turn_tap": [True]})  # done: not evaluated again
-    compare.evaluate_missing(cfg, tmp_path, "steps", bc)  # the ablation's run is not finished: nothing for it
+    for method in cfg.methods:  # the ablation's run is not finished: nothing for it
+        compare.evaluate_run(cfg, tmp_path / f"{method}_seed0", bc)
     assert len(launched) == 1 and launched[0][0].endswith("evaluate.py")
     assert launched[0][1:] == [f"checkpoint={tmp_path / 'var_seed0' / 'checkpoints' / 'final.pt'}", "tasks=train",
                                "episodes_per_task=25", "seed=2000", f"out={tmp_path / 'var_seed0' / 'eval_seed2000'}",
