@@ -4,7 +4,8 @@ seed: 0
 out: runs/bc_multitask        # run folder: checkpoints, logs, eval.json, results.md, PNGs, rerun files
 resume: false                 # continue a killed run from out/checkpoints/last.pt
 tasks: train                  # training tasks: 'train' = the ten paper tasks
-demos_per_task: 20            # 10 scenes x 2 variations (data.variations_per_scene): 56.3% against 10 demos' 43.3% (H14-C)
+demos_per_task: 50            # 25 scenes x 2 variations (data.variations_per_scene), the paper's count: at 14,000 steps
+                              # the mean of 20 demos (60.0 against 60.5%), drag 31 against 16%, Table III 56 against 43% (D50-14)
 progress: true
 threads: 2                    # torch threads for training
 
@@ -26,7 +27,7 @@ data:                         # -> nsactor.agents.training.make_dataset
     probability: 1.0          #   chance that a perturbable keyframe is perturbed
   variations_per_scene: 2     # variation-paired demos: each scene recorded under this many of its task's variations
                               # (its own and the next; at most the task's count), so only the instruction tells the
-                              # target; demos_per_task counts demos (20 at 2: 10 scenes x 2); 1 = one per scene (H14-C)
+                              # target; demos_per_task counts demos (50 at 2: 25 scenes x 2); 1 = one per scene (H14-C)
   engine: local               # local | ray (collection workers as Ray actors, at ray.address)
 
 tokenizer:                    # -> nsactor.agents.training.make_tokenizer

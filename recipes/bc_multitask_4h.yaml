@@ -1,13 +1,13 @@
 # python recipes/bc_multitask.py --config-name bc_multitask_4h               (4 training hours on the 2 cores)
 # python recipes/bc_multitask.py --config-name bc_multitask_4h resume=true   (continue it after a kill)
-# The default with the seed's protocol: 50 demos per task, half the rate, the training clock at 4 hours, full
+# The default over four hours: the same 50 demos per task, half the rate, the training clock at 4 hours, full
 # evaluations at 1, 2 and 4 training hours on two evaluation seeds, success_vs_minutes.png and its table in results.md.
 defaults:
   - bc_multitask
   - _self_
 
 out: runs/bc_multitask_4h
-demos_per_task: 50            # the seed's and the paper's demos per task (the hour-long default: 20)
+demos_per_task: 50            # the seed's and the paper's demos per task, as in the hour-long default
 
 train:
   steps: 100000               # more than 4 hours hold at ~210 ms per step: the clock ends the run and the schedule
