@@ -7,7 +7,6 @@ defaults:
   - _self_
 
 out: runs/bc_multitask_4h
-demos_per_task: 50            # the seed's and the paper's demos per task, as in the hour-long default
 
 train:
   steps: 100000               # more than 4 hours hold at ~210 ms per step: the clock ends the run and the schedule
