@@ -275,6 +275,7 @@ def main(cfg: DictConfig) -> None:
     bar.close()
     checkpoint(last)  # where a budget stopped it (resume=true then ends at once)
     timings["train_s"] = time.perf_counter() - t_train
+    clock.pause()  # the final evaluation below is not training: the curve's end point is at the loop's clock
     timings["train_clock_s"] = clock.seconds()  # the training loop alone (rounds and evaluations excluded)
     timings["steps"] = step
     timings["step_ms"] = 1000.0 * (clock.seconds() - clock.start) / max(step - step0, 1)
@@ -313,7 +314,7 @@ def main(cfg: DictConfig) -> None:
         res["generalization"] = {t: r for t, r in gen["tasks"].items()}
     if marks and eval_tasks:  # the curve's last point: the final checkpoint on every curve seed
         metrics["curve"] = [p for p in metrics["curve"] if p["checkpoint"] != final.name] + [  # once, on a resume too
-            curve_point(final, cfg, eval_tasks, step, clock.seconds(), done={int(cfg.eval.seed): res})]
+            curve_point(final, cfg, eval_tasks, step, timings["train_clock_s"], done={int(cfg.eval.seed): res})]
     timings["eval_s"] = time.perf_counter() - t_eval
     timings["total_s"] = time.perf_counter() - t_start
     res["timings"] = timings
