@@ -137,6 +137,12 @@ def bar_chart(runs: list[dict], path: str | Path) -> None:
     plt.close(fig)
 
 
+def with_end_point(points: list[dict], end: dict) -> list[dict]:
+    """The curve with ``end`` as its last point, replacing any earlier point of the same checkpoint (a finished run
+    resumed evaluates its final checkpoint again: the point is replaced, not added)."""
+    return [p for p in points if p["checkpoint"] != end["checkpoint"]] + [end]
+
+
 def curve_markdown(points: list[dict]) -> str:
     """The success-against-training-minutes table: one row per point (mean over its seeds, each seed, per task)."""
     if not points:

@@ -34,6 +34,7 @@ from nsactor.agents.reporting import (
     results_markdown,
     success_curve,
     training_curves,
+    with_end_point,
 )
 from nsactor.agents.rerun_viz import RerunEpisodeLogger, rerun_mode, show_recordings
 from nsactor.agents.training import (
@@ -313,8 +314,8 @@ def main(cfg: DictConfig) -> None:
         gen = evaluate(final, cfg, gen_tasks, int(cfg.eval.generalization_episodes), out, rerun_mode(cfg.rerun))
         res["generalization"] = {t: r for t, r in gen["tasks"].items()}
     if marks and eval_tasks:  # the curve's last point: the final checkpoint on every curve seed
-        metrics["curve"] = [p for p in metrics["curve"] if p["checkpoint"] != final.name] + [  # once, on a resume too
-            curve_point(final, cfg, eval_tasks, step, timings["train_clock_s"], done={int(cfg.eval.seed): res})]
+        metrics["curve"] = with_end_point(metrics["curve"], curve_point(  # once, on a resume too
+            final, cfg, eval_tasks, step, timings["train_clock_s"], done={int(cfg.eval.seed): res}))
     timings["eval_s"] = time.perf_counter() - t_eval
     timings["total_s"] = time.perf_counter() - t_start
     res["timings"] = timings

@@ -35,15 +35,15 @@ def test_pretraining_reduces_token_reconstruction_error(tmp_path):
     held = maps[:32]
     before = _recon_mse(vqvae, held)
     ckpt = tmp_path / "vq" / "vqvae.pt"
-    history = pretrain_vqvae(vqvae, maps, steps=150, batch_size=8, lr=2e-3, seed=0, progress=False,
+    history = pretrain_vqvae(vqvae, maps, steps=90, batch_size=8, lr=2e-3, seed=0, progress=False,
                              checkpoint_path=ckpt)
     after = _recon_mse(vqvae, held)
     print(f"token reconstruction MSE: {before:.4f} -> {after:.4f} (ratio {after / before:.2f}); "
           f"data variance {maps.var().item():.4f}; restarts {history['restarts']}")
-    # Measured 0.52 -> 0.12 (ratio 0.24) on the dev machine; the bounds leave room for float noise.
+    # Measured 0.52 -> 0.15 (ratio 0.29; the variance bound 0.21) at 90 steps; the bounds leave room for float noise.
     assert after < 0.5 * before
     assert after < 0.75 * maps.var().item()  # better than predicting the dataset mean colour
-    assert len(history["recon_loss"]) == len(history["vq_loss"]) == len(history["usage_per_scale"]) == 150
+    assert len(history["recon_loss"]) == len(history["vq_loss"]) == len(history["usage_per_scale"]) == 90
     assert all(len(u) == 6 for u in history["usage_per_scale"])
     assert len(history["ema_usage_per_scale"]) == 6
     # Written atomically at the end (no temporary file left) and reloadable.

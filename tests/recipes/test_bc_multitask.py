@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 from nsactor.agents.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from nsactor.agents.reporting import read_csv_logger
+from nsactor.agents.reporting import read_csv_logger, with_end_point
 from nsactor.agents.rerun_viz import rrd_entities
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -235,9 +235,13 @@ def test_the_success_curve_evaluates_at_training_minutes_on_every_seed_once(tmp_
     assert end["seeds"]["1000"]["mean_success"] == json.loads((out / "eval.json").read_text())["mean_success"]
     assert (out / "success_vs_minutes.png").stat().st_size > 0
     assert "Success against training minutes" in (out / "results.md").read_text()
-    _run(args + ["resume=true"])  # a finished run resumed: its end point is replaced, not added
-    assert [p["checkpoint"] for p in json.loads((out / "run.json").read_text())["curve"]] == [
-        "minutes_0.0001.pt", "final.pt"]
+
+
+def test_a_resumed_finished_run_replaces_its_curve_end_point_instead_of_adding_one():
+    mark, end = {"checkpoint": "minutes_60.pt", "minutes": 60.0}, {"checkpoint": "final.pt", "minutes": 240.0}
+    again = {"checkpoint": "final.pt", "minutes": 240.0, "mean_success": 0.8}
+    assert with_end_point([mark], end) == [mark, end]
+    assert with_end_point([mark, end], again) == [mark, again]
 
 
 def test_a_negative_curve_minute_is_refused_in_one_line(tmp_path):
