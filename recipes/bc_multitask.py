@@ -279,9 +279,9 @@ def main(cfg: DictConfig) -> None:
     clock.pause()  # the final evaluation below is not training: the curve's end point is at the loop's clock
     timings["train_clock_s"] = clock.seconds()  # the training loop alone (rounds and evaluations excluded)
     timings["steps"] = step
-    timings["step_ms"] = 1000.0 * (clock.seconds() - clock.start) / max(step - step0, 1)
-    timings["train_samples_per_second"] = (step - step0) * int(cfg.train.batch_size) / max(
-        clock.seconds() - clock.start, 1e-9)
+    leg_s = timings["train_clock_s"] - clock.start  # this call's share of the clock (a resume continues it)
+    timings["step_ms"] = 1000.0 * leg_s / max(step - step0, 1)
+    timings["train_samples_per_second"] = (step - step0) * int(cfg.train.batch_size) / max(leg_s, 1e-9)
     timings["processes"] = ctx.world_size
     final = out / "checkpoints" / "final.pt"
     checkpoint(final)

@@ -229,10 +229,10 @@ def test_the_success_curve_evaluates_at_training_minutes_on_every_seed_once(tmp_
         assert set(point["seeds"]["1000"]["tasks"]) == {"phone_on_base", "slide_block_to_color_target"}
         assert point["mean_success"] == pytest.approx(np.mean([v["mean_success"] for v in point["seeds"].values()]))
     # the end point is at the training loop's clock, not counting the final evaluation that follows it
-    timings = json.loads((out / "eval.json").read_text())["timings"]
-    assert end["minutes"] == pytest.approx(timings["train_clock_s"] / 60.0)
+    ev = json.loads((out / "eval.json").read_text())
+    assert end["minutes"] == pytest.approx(ev["timings"]["train_clock_s"] / 60.0)
     # the final's seed is the recipe's own final evaluation, not a second one
-    assert end["seeds"]["1000"]["mean_success"] == json.loads((out / "eval.json").read_text())["mean_success"]
+    assert end["seeds"]["1000"]["mean_success"] == ev["mean_success"]
     assert (out / "success_vs_minutes.png").stat().st_size > 0
     assert "Success against training minutes" in (out / "results.md").read_text()
 
