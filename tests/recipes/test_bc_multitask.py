@@ -20,7 +20,8 @@ ROOT = Path(__file__).resolve().parents[2]
 TASKS = "tasks=[phone_on_base,slide_block_to_color_target]"
 SMALL = ["demos_per_task=2", "data.image_size=64", "data.nerf_views=3", "data.nerf_image_size=16",
          "data.augment_every=0", "tokenizer.pretrain_steps=5", "tokenizer.batch_size=8", "progress=false",
-         "train.batch_size=4", "train.warmup_steps=2", "data.variations_per_scene=2"]  # slide: one scene, 2 variations
+         "train.batch_size=4", "train.warmup_steps=2", "data.variations_per_scene=2",  # slide: one scene, 2 variations
+         "eval.max_keyframes=3"]  # an untrained policy fails: 3 keyframes per episode instead of 25 keep episodes short
 
 
 def _run(args, timeout=600, env=None):

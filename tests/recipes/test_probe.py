@@ -15,7 +15,8 @@ def _probe(tmp_path, minutes="0.05", *extra):
          f"out={tmp_path / 'p.json'}", f"data.root={tmp_path / 'data'}", "demos_per_task=2", "val_demos=1",
          "data.image_size=64", "data.nerf_views=2", "data.nerf_image_size=16", "data.augment_every=0",
          "tokenizer.pretrain_steps=3", "tokenizer.batch_size=4", "train.batch_size=2", "train.warmup_steps=1",
-         "train.log_every=1", "train.lr=0.005", "eval.heldout_episodes=1", "eval.workers=1", "progress=false"],
+         "train.log_every=1", "train.lr=0.005", "eval.heldout_episodes=1", "eval.workers=1", "eval.max_keyframes=3",
+         "progress=false"],
         cwd=ROOT, capture_output=True, text=True, timeout=600)
 
 

@@ -106,7 +106,7 @@ def _replay(task, seed, actions):
 
 def test_killed_collection_resumes_to_exactly_the_requested_demos(tmp_path):
     out = tmp_path / "demos"
-    cmd = [sys.executable, "recipes/collect_demos.py", f"tasks=[{','.join(TASKS)}]", "demos_per_task=3",
+    cmd = [sys.executable, "recipes/collect_demos.py", f"tasks=[{','.join(TASKS)}]", "demos_per_task=2",
            "workers=1", "seed=5", f"out={out}", "progress=false", "image_size=32", "nerf_views=2",
            "nerf_image_size=16"]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
@@ -117,13 +117,13 @@ def test_killed_collection_resumes_to_exactly_the_requested_demos(tmp_path):
     _, alive = psutil.wait_procs(workers, timeout=15)
     assert not alive, [p.cmdline()[-1][:80] for p in alive]
     first = read_metadata(out)
-    assert 0 < len(first.episodes) < 6
+    assert 0 < len(first.episodes) < 4
     done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     meta = read_metadata(out)
-    assert meta.to_json()["demos_per_task"] == {t: 3 for t in TASKS}
-    assert len({e.episode_id for e in meta.episodes}) == len(meta.episodes) == 6
-    assert len({(e.task, e.index) for e in meta.episodes}) == 6
+    assert meta.to_json()["demos_per_task"] == {t: 2 for t in TASKS}
+    assert len({e.episode_id for e in meta.episodes}) == len(meta.episodes) == 4
+    assert len({(e.task, e.index) for e in meta.episodes}) == 4
     assert [(e.task, e.index) for e in meta.episodes[: len(first.episodes)]] == \
         [(e.task, e.index) for e in first.episodes]  # nothing committed before the kill was lost
     ds = load_demos(out, task_uniform=False)

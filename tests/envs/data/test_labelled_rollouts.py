@@ -183,7 +183,7 @@ _APPEND = """
 import sys, time
 from nsactor.envs.data import CollectionConfig, collect_labelled_rollouts
 from nsactor.envs.experts import ExpertPolicy
-cfg = CollectionConfig(tasks={tasks!r}, demos_per_task=4, out={out!r}, workers=1, seed=0, image_size=32, nerf_views=0,
+cfg = CollectionConfig(tasks={tasks!r}, demos_per_task=2, out={out!r}, workers=1, seed=0, image_size=32, nerf_views=0,
                        progress=False, first_index={first}, round={round})
 stats = collect_labelled_rollouts(cfg, ExpertPolicy)
 print("ROWS", stats["rows"], stats["on_plan_fraction"])
@@ -198,21 +198,21 @@ def test_appending_rounds_survives_kill_and_resumes(tmp_path):
     out = tmp_path / "dagger"
     subprocess.run(_append(out, 0, 100), cwd=ROOT, check=True, capture_output=True, timeout=300)
     first = read_metadata(out)
-    assert len(first.episodes) == 8 and {e.source for e in first.episodes} == {"dagger"}
-    proc = subprocess.Popen(_append(out, 1, 104), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    assert len(first.episodes) == 4 and {e.source for e in first.episodes} == {"dagger"}
+    proc = subprocess.Popen(_append(out, 1, 102), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     # kill once the second round has committed an episode
-    workers = kill_when(proc, lambda: len(read_metadata(out).episodes) > 8, "the round")
+    workers = kill_when(proc, lambda: len(read_metadata(out).episodes) > 4, "the round")
     psutil.wait_procs(workers, timeout=15)
     killed = read_metadata(out)
-    assert 8 < len(killed.episodes) < 16
+    assert 4 < len(killed.episodes) < 8
     load_demos(out, verify=True)  # what the kill left verifies
-    done = subprocess.run(_append(out, 1, 104), cwd=ROOT, capture_output=True, text=True, timeout=300)
+    done = subprocess.run(_append(out, 1, 102), cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
     meta = read_metadata(out)
     assert [(e.task, e.index) for e in meta.episodes[: len(killed.episodes)]] == \
         [(e.task, e.index) for e in killed.episodes]  # nothing committed before the kill was lost
     assert sorted((e.task, e.index, e.round) for e in meta.episodes) == sorted(
-        [(t, i, 0) for t in TASKS for i in range(100, 104)] + [(t, i, 1) for t in TASKS for i in range(104, 108)])
+        [(t, i, 0) for t in TASKS for i in range(100, 102)] + [(t, i, 1) for t in TASKS for i in range(102, 104)])
     ds = load_demos(out, verify=True)
     assert len(ds) == sum(e.rows for e in meta.episodes)
     assert not os.path.exists(out / "storage.grow")

@@ -228,7 +228,7 @@ def test_training_recipe_collects_and_evaluates_on_ray(cluster, tmp_path):
                            f"data.dir={tmp_path / 'demos'}", "data.engine=ray", "eval.engine=ray",
                            f"ray.address={cluster}", "tokenizer.pretrain_steps=2", "tokenizer.batch_size=2",
                            "train.batch_size=2", "train.steps=2", "train.eval_every=0", "eval.episodes_per_task=1",
-                           "eval.generalization_episodes=0", "progress=false", f"out={out}"],
+                           "eval.generalization_episodes=0", "eval.max_keyframes=3", "progress=false", f"out={out}"],
                           cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert json.loads((tmp_path / "demos" / "collect_stats.json").read_text())["engine"] == "ray"
