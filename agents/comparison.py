@@ -140,6 +140,79 @@ def training_fit(run_dir: str | Path, last: float = 0.1) -> dict[str, float]:
     return fit
 
 
+def fit_through_training(run_dir: str | Path, fractions=(0.25, 0.5, 0.75, 1.0), window: float = 0.1
+                         ) -> dict[float, dict[str, float]]:
+    """Each :data:`FIT_KEYS` scalar at points of a run's training: ``{f: {key: mean}}``, the mean over the logged
+    steps in ``((f - window) * S, f * S]`` of the run's last logged step ``S`` (``f = 1`` is :func:`training_fit`)."""
+    if not 0 < window <= 1 or any(not 0 < f <= 1 for f in fractions):
+        raise ValueError(f"fractions and window must lie in (0, 1], got fractions={list(fractions)}, window={window}")
+    series = read_csv_logger(Path(run_dir) / "logs")
+    out: dict[float, dict[str, float]] = {float(f): {} for f in fractions}
+    for name in FIT_KEYS:
+        rows = series.get(f"train/{name}")
+        if not rows:
+            continue
+        last = rows[-1][0]
+        for f in out:
+            vals = [v for step, v in rows if (f - window) * last < step <= f * last]
+            if vals:
+                out[f][name] = float(np.mean(vals))
+    return out
+
+
+def trajectory_markdown(trajectories: dict[str, dict[int, dict[float, dict[str, float]]]], title: str,
+                        keys=("acc_trans_fine", "acc_rot_1", "acc_token", "vns_ratio"), window: float = 0.1) -> str:
+    """``{method: {seed: fit_through_training(...)}}`` as a table: one row per method and point of training, the
+    mean over seeds of each of ``keys`` (``-`` where the method does not log it)."""
+    lines = [f"## {title}", "", f"Training-log values at fractions of each run's steps (mean over the last "
+             f"{100 * window:.0f}% of steps before each point, then over seeds).", "",
+             "| method | steps | " + " | ".join(keys) + " |", "|---|---|" + "---|" * len(keys)]
+    for method, per_seed in trajectories.items():
+        for f in sorted({f for t in per_seed.values() for f in t}):
+            cells = []
+            for k in keys:
+                values = [t[f][k] for t in per_seed.values() if k in t.get(f, {})]
+                cells.append(f"{np.mean(values):.3f}" if values else "-")
+            lines.append(f"| {method} | {100 * f:.0f}% | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def fit_curves(run_dirs: dict[str, list[str | Path]], path: str | Path, keys=FIT_KEYS, weight: float = 0.98) -> None:
+    """One panel per logged :data:`FIT_KEYS` scalar: per method every seed's EMA-smoothed training log (thin) and
+    their mean (bold), so that where the two methods part during training can be seen."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .reporting import smooth
+
+    logs = {m: [read_csv_logger(Path(d) / "logs") for d in dirs] for m, dirs in run_dirs.items()}
+    keys = [k for k in keys if any(f"train/{k}" in s for runs in logs.values() for s in runs)]
+    if not keys:
+        return
+    fig, axes = plt.subplots(len(keys), 1, figsize=(7, 1.8 * len(keys)), sharex=True, squeeze=False)
+    for ax, k in zip(axes[:, 0], keys, strict=True):
+        for i, (method, runs) in enumerate(logs.items()):
+            color = f"C{i}"
+            curves = [(np.array([s for s, _ in r[f"train/{k}"]]), smooth([v for _, v in r[f"train/{k}"]], weight))
+                      for r in runs if f"train/{k}" in r]
+            for steps, vals in curves:
+                ax.plot(steps, vals, lw=0.6, alpha=0.35, color=color)
+            if curves:
+                n = min(len(v) for _, v in curves)  # seeds log the same steps; the shortest bounds the mean
+                ax.plot(curves[0][0][:n], np.mean([v[:n] for _, v in curves], axis=0), lw=1.6, color=color,
+                        label=f"{method} ({len(curves)} seeds)")
+        ax.set_ylabel(k, fontsize=8)
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=7, loc="best")
+    axes[-1, 0].set_xlabel("step")
+    fig.suptitle(f"training fit through training (EMA {weight:g})")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def fit_summary(fits: dict[str, dict[int, dict[str, float]]]) -> dict[str, dict[str, dict]]:
     """``{method: {key: {mean, std, seeds}}}`` over the seeds of ``{method: {seed: training_fit(...)}}``."""
     out: dict[str, dict[str, dict]] = {}

@@ -30,11 +30,14 @@ import numpy as np
 from nsactor.agents.cli import recipe_main
 from nsactor.agents.comparison import (
     difference_markdown,
+    fit_curves,
     fit_markdown,
     fit_summary,
+    fit_through_training,
     paired_difference,
     per_seed_success,
     training_fit,
+    trajectory_markdown,
 )
 from nsactor.agents.reporting import bar_chart, results_markdown
 from nsactor.envs.data.io import atomic_write_json
@@ -204,6 +207,22 @@ def collect(cfg: DictConfig, out: Path, budget: str, seeds: list[int] | None = N
     return runs, episodes, fits
 
 
+def trajectories(cfg: DictConfig, out: Path, budget: str) -> tuple[dict, dict]:
+    """Per finished run's method name: ``{seed: agents.comparison.fit_through_training}`` and the run folders."""
+    traj, dirs = {}, {}
+    for seed in cfg.seeds:
+        for method in cfg.methods:
+            d = run_dir(out, method, int(seed), budget, cfg.methods[0])
+            if not (d / "run.json").exists():
+                continue
+            name = json.loads((d / "run.json").read_text())["method"]
+            t = fit_through_training(d)
+            if any(t.values()):
+                traj.setdefault(name, {})[int(seed)] = t
+                dirs.setdefault(name, []).append(d)
+    return traj, dirs
+
+
 def summary(cfg: DictConfig, runs: list[dict], episodes: dict, label: str) -> tuple[dict, str]:
     ref = cfg.methods[0]
     success = per_seed_success(runs)
@@ -256,6 +275,11 @@ def main(cfg: DictConfig) -> None:
         if fits:
             section["fit"] = fit_summary(fits)
             diff_text += "\n" + fit_markdown(section["fit"], f"Training fit, {label}", float(cfg.fit_last))
+            traj, dirs = trajectories(cfg, out, budget)
+            section["fit_through_training"] = {m: {str(s): {str(f): v for f, v in t.items()} for s, t in per.items()}
+                                               for m, per in traj.items()}
+            diff_text += "\n" + trajectory_markdown(traj, f"Fit through training, {label}")
+            fit_curves(dirs, out / f"fit_curves_{budget}.png")
         key = "equal_steps" if budget == "steps" else "equal_time"
         report[key] = report.get(key, {}) | section
         title = f"NSactor vs the predictor=none ablation, {label}"

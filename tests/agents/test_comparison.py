@@ -6,12 +6,15 @@ import numpy as np
 import pytest
 from nsactor.agents.comparison import (
     difference_markdown,
+    fit_curves,
     fit_markdown,
     fit_summary,
+    fit_through_training,
     paired_difference,
     paired_strata,
     per_seed_success,
     training_fit,
+    trajectory_markdown,
 )
 
 
@@ -90,3 +93,17 @@ def test_training_fit_means_the_last_fraction_of_each_logged_head(tmp_path):
     assert "| NSactor | 0.600 +- 0.100 |" in fit_markdown(summary, "fit")
     with pytest.raises(ValueError, match="last must be a fraction in \\(0, 1\\], got 0"):
         training_fit(tmp_path, last=0)
+
+
+def test_fit_through_training_means_the_window_before_each_point_and_is_drawn(tmp_path):
+    _log(tmp_path, "acc_token", [0.1] * 25 + [0.2] * 25 + [0.3] * 25 + [0.4] * 25)  # steps 25 .. 2500
+    _log(tmp_path, "vns_ratio", [0.05] * 100)
+    traj = fit_through_training(tmp_path, fractions=(0.25, 0.5, 1.0), window=0.1)
+    assert traj[0.25] == pytest.approx({"acc_token": 0.1, "vns_ratio": 0.05})
+    assert traj[0.5]["acc_token"] == pytest.approx(0.2) and traj[1.0]["acc_token"] == pytest.approx(0.4)
+    text = trajectory_markdown({"NSactor": {0: traj}}, "through", keys=("acc_token", "acc_rot_1"))
+    assert "| NSactor | 25% | 0.100 | - |" in text and "| NSactor | 100% | 0.400 | - |" in text
+    fit_curves({"NSactor": [tmp_path]}, tmp_path / "curves.png")
+    assert (tmp_path / "curves.png").stat().st_size > 1000
+    with pytest.raises(ValueError, match="window=0"):
+        fit_through_training(tmp_path, window=0)

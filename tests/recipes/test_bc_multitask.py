@@ -32,8 +32,8 @@ def _run(args, timeout=600, env=None):
 
 
 @pytest.fixture(scope="module")
-def data_dir(tmp_path_factory):
-    return tmp_path_factory.mktemp("data") / "demos"
+def data_dir(small_demos):
+    return small_demos
 
 
 def test_smoke_full_pipeline_with_reports_and_rerun(tmp_path, data_dir):

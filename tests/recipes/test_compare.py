@@ -58,6 +58,8 @@ def test_report_of_finished_runs_pairs_seeds_and_writes_compare_json(tmp_path):
     text = (tmp_path / "results.md").read_text()
     assert "Paired difference, equal steps" in text and "+50.0 points" in text
     assert report["equal_steps"]["fit"] == {"NSactor": {"acc_rot_1": {"mean": 0.8, "std": 0.0, "seeds": 1}}}
+    assert report["equal_steps"]["fit_through_training"]["NSactor"]["0"]["1.0"] == {"acc_rot_1": 0.8}
+    assert "Fit through training, equal steps" in text and (tmp_path / "fit_curves_steps.png").exists()
     assert "Training fit, equal steps" in text and "| NSactor | 0.800 +- 0.000 |" in text
     assert (tmp_path / "success_per_task_steps.png").exists()
 

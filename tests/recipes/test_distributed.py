@@ -46,19 +46,21 @@ def _max_param_diff(a, b) -> float:
 
 
 @pytest.fixture(scope="module")
-def one_process(tmp_path_factory):
+def one_process(tmp_path_factory, small_demos):
     root = tmp_path_factory.mktemp("ddp")
-    _single(root / "one", 1, root / "data")  # collects the demos and pretrains the tokenizer once
+    # the recipe tests' demos (the same data settings, collected here only if no recipe test has yet); the tokenizer
+    # is pretrained once
+    _single(root / "one", 1, small_demos)
     return root
 
 
 @pytest.fixture(scope="module")
-def two_processes(one_process):
+def two_processes(one_process, small_demos):
     """One torchrun step on the same data and frozen tokenizer (the resume test continues a copy of it)."""
     root = one_process
     (root / "two").mkdir()
     shutil.copy(root / "one" / "tokenizer.pt", root / "two" / "tokenizer.pt")  # the same frozen tokenizer
-    return root, _torchrun(root / "two", 1, root / "data")
+    return root, _torchrun(root / "two", 1, small_demos)
 
 
 def test_two_processes_match_one_on_the_first_step(two_processes):
@@ -73,13 +75,13 @@ def test_two_processes_match_one_on_the_first_step(two_processes):
     assert sorted(p.name for p in (root / "two" / "checkpoints").iterdir()) == ["final.pt", "last.pt"]
 
 
-def test_distributed_checkpoint_resumes_exactly(two_processes):
+def test_distributed_checkpoint_resumes_exactly(two_processes, small_demos):
     root, _ = two_processes
     (root / "straight").mkdir()
     shutil.copy(root / "one" / "tokenizer.pt", root / "straight" / "tokenizer.pt")
-    _torchrun(root / "straight", 2, root / "data")
+    _torchrun(root / "straight", 2, small_demos)
     shutil.copytree(root / "two", root / "resumed")  # a finished 1-step torchrun run, resumed to step 2
-    proc = _torchrun(root / "resumed", 2, root / "data", "resume=true")
+    proc = _torchrun(root / "resumed", 2, small_demos, "resume=true")
     assert "resumed from" in proc.stdout and "at step 1" in proc.stdout
     straight = load_checkpoint(root / "straight" / "checkpoints" / "final.pt")
     resumed = load_checkpoint(root / "resumed" / "checkpoints" / "final.pt")
