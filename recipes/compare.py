@@ -254,6 +254,10 @@ def main(cfg: DictConfig) -> None:
     report: dict = {"seeds": [int(s) for s in cfg.seeds], "methods": list(cfg.methods), "reference": cfg.methods[0],
                     "overrides": list(cfg.overrides), "budget": cfg.budget, "eval_seeds": eval_seeds(cfg, bc)}
     budgets = ["steps", "time"] if cfg.budget == "both" else [cfg.budget]
+    previous = json.loads((out / "compare.json").read_text()).get("equal_time", {}) \
+        if (out / "compare.json").exists() else {}
+    if "time" not in budgets and previous.get("time_ratio"):  # an equal-steps call keeps the measured ratio
+        report["equal_time"] = {k: previous[k] for k in ("time_ratio", "steps") if k in previous}
     steps = {m: int(bc.train.steps) for m in cfg.methods}
     text = ""
     for budget in budgets:

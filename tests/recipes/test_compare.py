@@ -74,6 +74,14 @@ def test_equal_time_budget_gives_the_ablation_steps_times_the_ratio(tmp_path):
     assert report["equal_time"]["time_ratio"] == {"ratio": 1.5, "source": "given"}
     assert report["equal_time"]["difference"]["none"]["mean"] == -0.5
     assert "equal_steps" not in report and "Paired difference, equal wall time" in (tmp_path / "results.md").read_text()
+    # an equal-steps call later keeps the ratio, and a resumed equal-time call uses it instead of measuring again
+    _fake_run(tmp_path / "none_seed0", "none", 0, 10, {t: [True, False] for t in TASKS})
+    _compare(f"out={tmp_path}", "seeds=[0]", "budget=steps", "run_missing=false", "n_boot=100")
+    assert json.loads((tmp_path / "compare.json").read_text())["equal_time"]["time_ratio"]["ratio"] == 1.5
+    _compare(f"out={tmp_path}", "seeds=[0]", "budget=time", "run_missing=false", "n_boot=100",
+             "overrides=['train.steps=10']")
+    kept = json.loads((tmp_path / "compare.json").read_text())["equal_time"]
+    assert kept["time_ratio"] == {"ratio": 1.5, "source": "kept from an earlier call"} and kept["steps"]["none"] == 15
 
 
 def test_missing_runs_are_launched_in_pairs_with_the_time_budget_steps(tmp_path, monkeypatch):
