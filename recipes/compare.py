@@ -1,6 +1,6 @@
 """Train and evaluate NSactor and the ``predictor=none`` ablation with identical data, steps and seeds; write one
 results table with both rows (mean +- std over seeds), the paired difference per seed with a bootstrap interval,
-and ``compare.json``.
+the heads' training fit at the end and through training (``fit_curves_<budget>.png``), and ``compare.json``.
 
     python recipes/compare.py seeds=[0,1,2]                    # equal steps (the default budget of bc_multitask)
     python recipes/compare.py seeds=[0,1,2] budget=both        # + equal wall time: the ablation gets the steps
