@@ -85,9 +85,18 @@ def results_markdown(runs: list[dict], title: str = "NSactor results") -> str:
                   "training steps " + ", ".join(f"{m} {n}" for m, n in steps.items()))
     setup = (f"{r0['demos_per_task']} demos per task, {steps_text}, seeds {seeds} "
              f"({len(seeds)} seed{'s' if len(seeds) > 1 else ''}), success rates in % as mean±std over seeds")
+    # compare.py: a run's final per-task rates averaged over the evaluation seeds it has (``eval_seeds``)
+    eval_seeds = {tuple(r.get("eval_seeds") or ()) for r in runs}
+    if len(eval_seeds) == 1 and len(next(iter(eval_seeds))) > 1:
+        pooled = f", on each of evaluation seeds {list(next(iter(eval_seeds)))} (their mean; Table III on the first)"
+    elif any(len(e) > 1 for e in eval_seeds):
+        pooled = ", on the evaluation seeds each run has (their mean; Table III on the first)"
+    else:
+        pooled = ""
     out = [f"# {title}", ""]
     out += ["## Table I: multi-task performance (final checkpoint)", "",
-            f"{setup}; {r0['episodes_per_task']} evaluation episodes per task and seed, fixed episode seeds.", ""]
+            f"{setup}; {r0['episodes_per_task']} evaluation episodes per task and seed{pooled}, fixed episode seeds.",
+            ""]
     out += _table(by_method, TABLE_COLUMNS, lambda r: r.get("final", {}))
     out += ["", "## Table II: best checkpoint per task", "",
             f"{setup}; per task, the best of the checkpoints evaluated during training "

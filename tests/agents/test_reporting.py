@@ -46,3 +46,13 @@ def test_training_curves_draw_raw_and_smoothed(tmp_path):
     series = {"train/acc_trans": [(i, float(i % 2)) for i in range(50)], "eval/success": [(10, 0.2), (50, 0.4)]}
     training_curves(series, tmp_path / "acc.png", keys=list(series))
     assert (tmp_path / "acc.png").stat().st_size > 1000
+
+
+def test_the_results_table_says_when_its_rates_are_means_over_evaluation_seeds():
+    from nsactor.agents.reporting import results_markdown
+
+    run = {"method": "NSactor", "seed": 0, "steps": 10, "demos_per_task": 2, "episodes_per_task": 25,
+           "final": {"turn_tap": 0.5}, "history": [], "generalization": {}}
+    assert "25 evaluation episodes per task and seed, fixed" in results_markdown([run])
+    text = results_markdown([run | {"eval_seeds": [1000, 2000]}, run | {"seed": 1, "eval_seeds": [1000, 2000]}])
+    assert "per task and seed, on each of evaluation seeds [1000, 2000] (their mean; Table III on the first)" in text

@@ -149,6 +149,9 @@ def test_further_evaluation_seeds_average_the_tables_and_pool_the_paired_episode
     per_seed = report["equal_steps"]["difference"]["none"]["per_seed"]
     assert per_seed == {"0": pytest.approx(0.625), "1": pytest.approx(0.25)}
     assert report["equal_steps"]["difference"]["none"]["episodes"] == 2 * 8 + 2 * 4
+    # the table says its rates are means over evaluation seeds, here not the same for every run
+    text = (tmp_path / "results.md").read_text()
+    assert "per task and seed, on the evaluation seeds each run has (their mean" in text
 
 
 def test_further_evaluation_seeds_are_run_on_each_final_checkpoint_as_the_run_evaluated(tmp_path, monkeypatch):
