@@ -130,20 +130,13 @@ def training_fit(run_dir: str | Path, last: float = 0.1) -> dict[str, float]:
     ``logs``, read by :func:`nsactor.agents.reporting.read_csv_logger`); keys the run did not log are left out."""
     if not 0 < last <= 1:
         raise ValueError(f"last must be a fraction in (0, 1], got {last!r}")
-    series = read_csv_logger(Path(run_dir) / "logs")
-    fit = {}
-    for name in FIT_KEYS:
-        rows = series.get(f"train/{name}")
-        if rows:
-            end = rows[-1][0] * (1.0 - last)
-            fit[name] = float(np.mean([v for step, v in rows if step > end]))
-    return fit
+    return fit_through_training(run_dir, (1.0,), last)[1.0]
 
 
 def fit_through_training(run_dir: str | Path, fractions=(0.25, 0.5, 0.75, 1.0), window: float = 0.1
                          ) -> dict[float, dict[str, float]]:
     """Each :data:`FIT_KEYS` scalar at points of a run's training: ``{f: {key: mean}}``, the mean over the logged
-    steps in ``((f - window) * S, f * S]`` of the run's last logged step ``S`` (``f = 1`` is :func:`training_fit`)."""
+    steps in ``((f - window) * S, f * S]`` of the run's last logged step ``S`` (``f = 1``: :func:`training_fit`)."""
     if not 0 < window <= 1 or any(not 0 < f <= 1 for f in fractions):
         raise ValueError(f"fractions and window must lie in (0, 1], got fractions={list(fractions)}, window={window}")
     series = read_csv_logger(Path(run_dir) / "logs")

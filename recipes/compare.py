@@ -36,7 +36,6 @@ from nsactor.agents.comparison import (
     fit_through_training,
     paired_difference,
     per_seed_success,
-    training_fit,
     trajectory_markdown,
 )
 from nsactor.agents.reporting import bar_chart, results_markdown
@@ -44,6 +43,7 @@ from nsactor.envs.data.io import atomic_write_json
 from omegaconf import DictConfig, OmegaConf
 
 HERE = Path(__file__).resolve().parent
+FIT_POINTS = (0.25, 0.5, 0.75, 1.0)  # fractions of each run's steps at which the report gives the heads' fit
 BUDGETS = ("steps", "time", "both")
 
 
@@ -181,11 +181,13 @@ def with_eval_seeds(run: dict, d: Path, seeds: list[int]) -> tuple[dict, list[di
 
 
 def collect(cfg: DictConfig, out: Path, budget: str, seeds: list[int] | None = None
-            ) -> tuple[list[dict], dict[str, dict[int, list[dict]]], dict]:
-    """The finished runs, per method and seed their evaluation episodes, and per method and seed their training
-    fit (``agents.comparison.training_fit``, by the runs' method names). With ``seeds`` (the evaluation seeds), a
-    training seed's runs use the evaluation seeds that all of its methods have, so that their episodes pair."""
-    runs, episodes, fits = [], {m: {} for m in cfg.methods}, {}
+            ) -> tuple[list[dict], dict[str, dict[int, list[dict]]], dict, dict]:
+    """The finished runs, per method and seed their evaluation episodes, per method and seed their training fit at
+    quarters of training (``agents.comparison.fit_through_training`` over the last ``fit_last`` before each; the
+    fraction 1.0 is ``training_fit``), and per method the folders of the runs with a fit (both by the runs' method
+    names). With ``seeds`` (the evaluation seeds), a training seed's runs use the evaluation seeds that all of its
+    methods have, so that their episodes pair."""
+    runs, episodes, fits, fit_dirs = [], {m: {} for m in cfg.methods}, {}, {}
     seeds = seeds or []
     for seed in cfg.seeds:
         dirs = [run_dir(out, m, int(seed), budget, cfg.methods[0]) for m in cfg.methods]
@@ -201,26 +203,11 @@ def collect(cfg: DictConfig, out: Path, budget: str, seeds: list[int] | None = N
                 eps = json.loads((d / "eval.json").read_text())["episodes"]
             runs.append(run)
             episodes[method][int(seed)] = eps
-            fit = training_fit(d, float(cfg.fit_last))
-            if fit:  # keyed by the run's own method name, as the success tables are
-                fits.setdefault(runs[-1]["method"], {})[int(seed)] = fit
-    return runs, episodes, fits
-
-
-def trajectories(cfg: DictConfig, out: Path, budget: str) -> tuple[dict, dict]:
-    """Per finished run's method name: ``{seed: agents.comparison.fit_through_training}`` and the run folders."""
-    traj, dirs = {}, {}
-    for seed in cfg.seeds:
-        for method in cfg.methods:
-            d = run_dir(out, method, int(seed), budget, cfg.methods[0])
-            if not (d / "run.json").exists():
-                continue
-            name = json.loads((d / "run.json").read_text())["method"]
-            t = fit_through_training(d)
-            if any(t.values()):
-                traj.setdefault(name, {})[int(seed)] = t
-                dirs.setdefault(name, []).append(d)
-    return traj, dirs
+            fit = fit_through_training(d, FIT_POINTS, float(cfg.fit_last))
+            if any(fit.values()):  # keyed by the run's own method name, as the success tables are
+                fits.setdefault(run["method"], {})[int(seed)] = fit
+                fit_dirs.setdefault(run["method"], []).append(d)
+    return runs, episodes, fits, fit_dirs
 
 
 def summary(cfg: DictConfig, runs: list[dict], episodes: dict, label: str) -> tuple[dict, str]:
@@ -269,7 +256,7 @@ def main(cfg: DictConfig) -> None:
             report["equal_time"] = {"time_ratio": ratio, "steps": steps}
             atomic_write_json(out / "compare.json", report)  # the ratio is kept before any equal-time run starts
         train_missing(cfg, out, budget, steps, bc)  # each run evaluated on the further seeds as it ends
-        runs, episodes, fits = collect(cfg, out, budget, report["eval_seeds"])
+        runs, episodes, fits, fit_dirs = collect(cfg, out, budget, report["eval_seeds"])
         if not runs:
             print(f"no finished runs for budget={budget} in {out}")
             continue
@@ -277,13 +264,12 @@ def main(cfg: DictConfig) -> None:
         section, diff_text = summary(cfg, runs, episodes, label)
         section["run_steps"] = {r["method"]: r["steps"] for r in runs}  # as the runs recorded them
         if fits:
-            section["fit"] = fit_summary(fits)
+            section["fit"] = fit_summary({m: {s: f[1.0] for s, f in per.items()} for m, per in fits.items()})
+            section["fit_through_training"] = {m: {str(s): {str(p): v for p, v in f.items()} for s, f in per.items()}
+                                               for m, per in fits.items()}
             diff_text += "\n" + fit_markdown(section["fit"], f"Training fit, {label}", float(cfg.fit_last))
-            traj, dirs = trajectories(cfg, out, budget)
-            section["fit_through_training"] = {m: {str(s): {str(f): v for f, v in t.items()} for s, t in per.items()}
-                                               for m, per in traj.items()}
-            diff_text += "\n" + trajectory_markdown(traj, f"Fit through training, {label}")
-            fit_curves(dirs, out / f"fit_curves_{budget}.png")
+            diff_text += "\n" + trajectory_markdown(fits, f"Fit through training, {label}", window=float(cfg.fit_last))
+            fit_curves(fit_dirs, out / f"fit_curves_{budget}.png")
         key = "equal_steps" if budget == "steps" else "equal_time"
         report[key] = report.get(key, {}) | section
         title = f"NSactor vs the predictor=none ablation, {label}"
