@@ -1,6 +1,7 @@
 """torchrun + DistributedDataParallel: two processes compute the one-process step on the same global batch, and a
 distributed run's checkpoint resumes exactly."""
 
+import re
 import shutil
 import subprocess
 import sys
@@ -38,11 +39,26 @@ def _torchrun(out, steps, data, *extra):
                  f"data.dir={data}", f"out={out}", f"train.steps={steps}", "train.distributed=true", *extra])
 
 
-def _max_param_diff(a, b) -> float:
+# The bias of each translation map's last conv adds one constant to every voxel's logit, which the softmax over the
+# volume ignores: its gradient is zero in exact arithmetic, so LAMB's normalised first step moves it by the sign of
+# rounding noise alone (measured: 8e-5 apart between one and two processes while every other tensor agrees to 2e-6).
+GRADIENT_FREE = re.compile(r"q_heads\.trans\.\d+\.2\.bias$")
+
+
+def _max_param_diff(a, b, skip: re.Pattern | None = None) -> float:
     sa, sb = a["loss_state"], b["loss_state"]
     assert sa.keys() == sb.keys()
     return max((sa[k].double() - sb[k].double()).abs().max().item() for k in sa
-               if sa[k].is_floating_point() and sa[k].numel())
+               if sa[k].is_floating_point() and sa[k].numel() and not (skip and skip.search(k)))
+
+
+def _max_gradient_diff(a, b) -> float:
+    """Largest difference of LAMB's first moments (after one step: (1 - beta1) times the clipped mean gradient, what
+    the gradient all-reduce decides), relative to the largest first moment."""
+    ma = [s["exp_avg"].double() for s in a["optimizer"]["state"].values()]
+    mb = [s["exp_avg"].double() for s in b["optimizer"]["state"].values()]
+    assert len(ma) == len(mb) and ma
+    return max((x - y).abs().max().item() for x, y in zip(ma, mb, strict=True)) / max(x.abs().max().item() for x in ma)
 
 
 @pytest.fixture(scope="module")
@@ -70,7 +86,8 @@ def test_two_processes_match_one_on_the_first_step(two_processes):
     two = load_checkpoint(root / "two" / "checkpoints" / "final.pt")
     assert one["step"] == two["step"] == 1
     assert abs(one["metrics"]["train"]["loss"] - two["metrics"]["train"]["loss"]) < 1e-5
-    assert _max_param_diff(one, two) < 1e-5
+    assert _max_gradient_diff(one, two) < 1e-4  # measured 1.5e-6; a missing or summed all-reduce gives ~1
+    assert _max_param_diff(one, two, skip=GRADIENT_FREE) < 1e-5
     # rank 0 alone wrote: one set of logs and checkpoints
     assert sorted(p.name for p in (root / "two" / "checkpoints").iterdir()) == ["final.pt", "last.pt"]
 
