@@ -76,17 +76,21 @@ def time_ratio(cfg: DictConfig, out: Path, bc: DictConfig) -> dict:
         if not ratio > 0:
             raise ValueError(f"time_ratio must be a number > 0, 'runs' or null, got {cfg.time_ratio!r}")
         return {"ratio": ratio, "source": "given"}
-    previous = out / "compare.json"
-    if previous.exists():
-        kept = json.loads(previous.read_text()).get("equal_time", {}).get("time_ratio")
-        if kept:
-            return kept | {"source": "kept from an earlier call"}
+    kept = kept_equal_time(out).get("time_ratio")
+    if kept:
+        return kept | {"source": "kept from an earlier call"}
     import torch
     from nsactor.agents.benchmarks import step_time_ratio
 
     torch.set_num_threads(int(bc.threads))
     print(f"measuring the step-time ratio (batch {bc.train.batch_size}, {bc.threads} threads) ...")
     return step_time_ratio(int(bc.train.batch_size)) | {"source": "measured"}
+
+
+def kept_equal_time(out: Path) -> dict:
+    """The ``equal_time`` section of an earlier call's ``compare.json`` in ``out`` (empty when there is none)."""
+    path = out / "compare.json"
+    return json.loads(path.read_text()).get("equal_time", {}) if path.exists() else {}
 
 
 def ratio_from_runs(cfg: DictConfig, out: Path) -> dict:
@@ -241,8 +245,7 @@ def main(cfg: DictConfig) -> None:
     report: dict = {"seeds": [int(s) for s in cfg.seeds], "methods": list(cfg.methods), "reference": cfg.methods[0],
                     "overrides": list(cfg.overrides), "budget": cfg.budget, "eval_seeds": eval_seeds(cfg, bc)}
     budgets = ["steps", "time"] if cfg.budget == "both" else [cfg.budget]
-    previous = json.loads((out / "compare.json").read_text()).get("equal_time", {}) \
-        if (out / "compare.json").exists() else {}
+    previous = kept_equal_time(out)
     if "time" not in budgets and previous.get("time_ratio"):  # an equal-steps call keeps the measured ratio
         report["equal_time"] = {k: previous[k] for k in ("time_ratio", "steps") if k in previous}
     steps = {m: int(bc.train.steps) for m in cfg.methods}
