@@ -61,11 +61,11 @@ def bc_config(overrides: list[str]) -> DictConfig:
     return OmegaConf.merge(base, OmegaConf.from_dotlist(plain)) if plain else base
 
 
-def time_ratio(cfg: DictConfig, out: Path, bc: DictConfig) -> dict:
+def time_ratio(cfg: DictConfig, out: Path, bc: DictConfig, kept: dict | None = None) -> dict:
     """NSactor's step time over the ablation's: given (``time_ratio=R``), from the finished equal-steps runs' own
-    training loops (``time_ratio=runs``), kept from an earlier call of this comparison (``compare.json``, so a resumed
-    comparison keeps its step counts), or measured now in alternating rounds on the default batch
-    (``agents.benchmarks.step_time_ratio``)."""
+    training loops (``time_ratio=runs``), kept from an earlier call of this comparison (``kept``, the ``equal_time``
+    section of its ``compare.json``, so a resumed comparison keeps its step counts), or measured now in alternating
+    rounds on the default batch (``agents.benchmarks.step_time_ratio``)."""
     if cfg.time_ratio == "runs":
         return ratio_from_runs(cfg, out)
     if cfg.time_ratio is not None:
@@ -76,9 +76,8 @@ def time_ratio(cfg: DictConfig, out: Path, bc: DictConfig) -> dict:
         if not ratio > 0:
             raise ValueError(f"time_ratio must be a number > 0, 'runs' or null, got {cfg.time_ratio!r}")
         return {"ratio": ratio, "source": "given"}
-    kept = kept_equal_time(out).get("time_ratio")
-    if kept:
-        return kept | {"source": "kept from an earlier call"}
+    if (kept or {}).get("time_ratio"):
+        return kept["time_ratio"] | {"source": "kept from an earlier call"}
     import torch
     from nsactor.agents.benchmarks import step_time_ratio
 
@@ -254,7 +253,7 @@ def main(cfg: DictConfig) -> None:
         if budget == "time":
             if cfg.time_ratio == "runs":  # the reference's equal-steps runs come first: the ratio is theirs
                 train_missing(cfg, out, "steps", steps)
-            ratio = time_ratio(cfg, out, bc)
+            ratio = time_ratio(cfg, out, bc, previous)
             steps = time_budget_steps(cfg, bc, ratio)
             report["equal_time"] = {"time_ratio": ratio, "steps": steps}
             atomic_write_json(out / "compare.json", report)  # the ratio is kept before any equal-time run starts
